@@ -1,0 +1,124 @@
+"""Kinematic gantry model: per-axis trapezoidal profiles, time-synchronised.
+
+Used by the simulated world to move the gripper and by the wire-level
+emulators (CANopen drives, GRBL controller) that sit in front of it.
+Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+AXES = ("x", "y", "z", "yaw")
+
+
+@dataclass
+class AxisProfile:
+    """A rest-to-rest move from ``start`` to ``end`` with limits ``v``, ``a``.
+
+    ``duration`` is the minimal time; ``stretch`` (>= duration) slows the
+    move so several axes finish together.
+    """
+
+    start: float
+    end: float
+    v: float
+    a: float
+    duration: float = 0.0
+    t_acc: float = 0.0
+    v_peak: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.plan(None)
+
+    def plan(self, total: float | None) -> None:
+        d = abs(self.end - self.start)
+        if d == 0.0:
+            self.duration, self.t_acc, self.v_peak = 0.0, 0.0, 0.0
+            return
+        t_min = _min_time(d, self.v, self.a)
+        T = t_min if total is None or total < t_min else total
+        # Solve for the peak speed that covers d in T with acceleration a:
+        # d = vp * (T - vp / a)  ->  vp = (a T - sqrt(a^2 T^2 - 4 a d)) / 2
+        disc = max(0.0, self.a * self.a * T * T - 4.0 * self.a * d)
+        vp = 0.5 * (self.a * T - math.sqrt(disc))
+        self.duration, self.t_acc, self.v_peak = T, vp / self.a, vp
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time ``t`` after the start."""
+        if self.duration == 0.0 or t >= self.duration:
+            return self.end, 0.0
+        t = max(0.0, t)
+        sgn = 1.0 if self.end >= self.start else -1.0
+        a, vp, ta, T = self.a, self.v_peak, self.t_acc, self.duration
+        if t < ta:
+            s, v = 0.5 * a * t * t, a * t
+        elif t < T - ta:
+            s, v = 0.5 * a * ta * ta + vp * (t - ta), vp
+        else:
+            r = T - t
+            s, v = abs(self.end - self.start) - 0.5 * a * r * r, a * r
+        return self.start + sgn * s, sgn * v
+
+
+def _min_time(d: float, v: float, a: float) -> float:
+    if d <= v * v / a:  # triangular profile
+        return 2.0 * math.sqrt(d / a)
+    return d / v + v / a
+
+
+@dataclass
+class GantryModel:
+    """Four axes moving on synchronised trapezoids; time advances by ``step``.
+
+    limits: axis -> (v_max, a_max). ``command`` starts a move from the
+    current position (a move in progress is replaced, starting from rest at
+    the current point: a simplification that real drives blend smoothly).
+    """
+
+    limits: dict[str, tuple[float, float]] = field(
+        default_factory=lambda: {
+            "x": (2.0, 10.0), "y": (2.0, 10.0), "z": (1.5, 10.0), "yaw": (6.0, 30.0),
+        }
+    )
+    position: dict[str, float] = field(default_factory=lambda: dict.fromkeys(AXES, 0.0))
+    _profiles: dict[str, AxisProfile] = field(default_factory=dict)
+    _t: float = 0.0
+
+    def command(self, target: dict[str, float], speed: float = 1.0) -> float:
+        """Start a move to ``target`` (a subset of axes); returns its duration (s)."""
+        if not 0.0 < speed <= 1.0:
+            raise ValueError(f"speed scale {speed} not in (0, 1]")
+        profiles = {}
+        for ax, end in target.items():
+            v, a = self.limits[ax]
+            profiles[ax] = AxisProfile(self.position[ax], float(end), v * speed, a * speed * speed)
+        total = max((p.duration for p in profiles.values()), default=0.0)
+        for p in profiles.values():
+            p.plan(total)
+        self._profiles, self._t = profiles, 0.0
+        return total
+
+    def halt(self) -> None:
+        """Stop where the axes are now (an ideal quick stop)."""
+        self._profiles = {}
+
+    @property
+    def moving(self) -> bool:
+        return any(self._t < p.duration for p in self._profiles.values())
+
+    def remaining(self) -> float:
+        """Seconds until the current move completes (0 when idle)."""
+        return max((p.duration - self._t for p in self._profiles.values()), default=0.0)
+
+    def step(self, dt: float) -> None:
+        self._t += dt
+        for ax, p in self._profiles.items():
+            self.position[ax] = p.at(self._t)[0]
+        if not self.moving:
+            self._profiles = {}
+
+    def velocity(self) -> dict[str, float]:
+        return {ax: (self._profiles[ax].at(self._t)[1] if ax in self._profiles else 0.0)
+                for ax in AXES}

@@ -1,0 +1,247 @@
+"""Daemon configuration: pydantic models read from TOML.
+
+Unknown keys and bad values are refused at start with a message that names
+the key (as a dotted path) and the value. Units are SI (metres, seconds,
+radians) unless a key's name says otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration file could not be used; the message names key and value."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CellConfig(_Strict):
+    name: str = "cell"
+    mode: Literal["continuous", "clean"] = "continuous"
+    state_dir: Path = Field(
+        default_factory=lambda: _env_dir("STATE_DIRECTORY", "/var/lib/zenpickd")
+    )
+    runtime_dir: Path = Field(
+        default_factory=lambda: _env_dir("RUNTIME_DIRECTORY", "/run/zenpickd")
+    )
+    autostart: bool = False
+    """Start picking as soon as the cell is ready (sim and demos); a real cell
+    waits for ``zenpickctl start``."""
+    max_picks: int = Field(default=0, ge=0)
+    """Stop picking after this many attempts (0 = never); the daemon exits
+    afterwards when ``exit_when_done`` is set."""
+    exit_when_done: bool = False
+    calibration_file: Path | None = None
+    """Defaults to ``state_dir/calibration.json``."""
+
+
+class GridConfig(_Strict):
+    x0: float = 0.0
+    y0: float = 0.0
+    cell: float = Field(default=0.005, gt=0.0, le=0.05)
+    nx: int = Field(default=300, ge=8)
+    ny: int = Field(default=200, ge=8)
+
+
+class GripperGeometryConfig(_Strict):
+    finger_length: float = Field(default=0.35, gt=0.0)
+    max_opening: float = Field(default=0.30, gt=0.0)
+    finger_thickness: float = Field(default=0.02, gt=0.0)
+    finger_width: float = Field(default=0.06, gt=0.0)
+
+
+class DeviceConfig(_Strict):
+    """A device: which backend, and that backend's own options (forwarded to
+    its constructor, which refuses unknown ones by name)."""
+
+    backend: str = "sim"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class GantryConfig(DeviceConfig):
+    v_xy: float = Field(default=2.0, gt=0.0)
+    a_xy: float = Field(default=10.0, gt=0.0)
+    v_z: float = Field(default=1.5, gt=0.0)
+    a_z: float = Field(default=10.0, gt=0.0)
+    v_yaw: float = Field(default=6.0, gt=0.0)
+    a_yaw: float = Field(default=30.0, gt=0.0)
+    safe_z: float = Field(default=0.45, gt=0.0)
+    """Travel height above the belt, metres."""
+    chute: tuple[float, float, float] = (0.75, -0.25, 0.5)
+    """Gantry (x, y, z) above the chute where objects are released."""
+    park: tuple[float, float, float] = (0.75, 0.5, 0.5)
+    home_timeout: float = Field(default=60.0, gt=0.0)
+
+
+class SimConfig(_Strict):
+    seed: int = 0
+    objects_file: Path | None = None
+    objects: int | None = Field(default=None, ge=0)
+    """Override the object-mix file's count."""
+    world: dict[str, Any] = Field(default_factory=dict)
+    """Extra WorldConfig fields, forwarded by name."""
+
+
+class PickingConfig(_Strict):
+    n_sample: int = Field(default=200, ge=1)
+    n_angles: int = Field(default=16, ge=2)
+    low_score: float = Field(default=0.1, ge=0.0, le=1.0)
+    p_low: float = Field(default=0.05, ge=0.0, le=1.0)
+    slip_opening: float = Field(default=0.012, ge=0.0)
+    """An opening below this during lift or throw means the object slipped (m)."""
+    approach_clearance: float = Field(default=0.10, ge=0.0)
+    """Pre-grasp height above the handle before the descent (m)."""
+    lift_height: float = Field(default=0.40, gt=0.0)
+    belt_speed: float = Field(default=0.05, ge=0.0)
+    """Belt speed in continuous mode, m/s."""
+    clean_advance: float = Field(default=0.15, gt=0.0)
+    """Belt advance in clean mode when nothing worth picking remains, metres."""
+    empty_wait: float = Field(default=1.0, gt=0.0)
+    """Wait before looking again when there is no material (s)."""
+    phase_timeout: float = Field(default=10.0, gt=0.0)
+    """Upper bound of every motion phase (s)."""
+    seed: int = 0
+    use_unknown: bool = False
+    """Add the unknown-mask slices as features (the paper's shadow fix)."""
+
+
+class LearningConfig(_Strict):
+    schedule: Literal["interval", "every-n", "never"] = "interval"
+    interval: float = Field(default=10.0, gt=0.0)
+    """Seconds of the daemon's clock between training rounds."""
+    every_n: int = Field(default=100, ge=1)
+    min_samples: int = Field(default=20, ge=2)
+    min_per_class: int = Field(default=3, ge=1)
+    keep_models: int = Field(default=5, ge=1)
+    lockstep: bool = False
+    """Pause picking while a round trains (for simulated clocks, which run
+    faster than the trainer)."""
+
+
+class ControlConfig(_Strict):
+    socket: Path | None = None
+    """Defaults to ``runtime_dir/zenpickd.sock``."""
+    mode: int = 0o660
+
+
+class WatchdogConfig(_Strict):
+    lag_warn: float = Field(default=0.2, gt=0.0)
+    """Event-loop lag that gets logged (s)."""
+    lag_fault: float = Field(default=2.0, gt=0.0)
+    """Lag at which the watchdog stops being fed (s)."""
+
+
+class Config(_Strict):
+    cell: CellConfig = CellConfig()
+    grid: GridConfig = GridConfig()
+    gripper_geometry: GripperGeometryConfig = GripperGeometryConfig()
+    camera: DeviceConfig = DeviceConfig()
+    gantry: GantryConfig = GantryConfig()
+    gripper: DeviceConfig = DeviceConfig()
+    plc: DeviceConfig = DeviceConfig()
+    sim: SimConfig = SimConfig()
+    picking: PickingConfig = PickingConfig()
+    learning: LearningConfig = LearningConfig()
+    control: ControlConfig = ControlConfig()
+    watchdog: WatchdogConfig = WatchdogConfig()
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    @model_validator(mode="after")
+    def _check(self) -> Config:
+        g = self.gripper_geometry
+        if g.max_opening >= 2 * g.finger_length:
+            raise ValueError(
+                f"gripper_geometry.max_opening={g.max_opening} must be < 2*finger_length"
+            )
+        return self
+
+    @property
+    def socket_path(self) -> Path:
+        return self.control.socket or self.cell.runtime_dir / "zenpickd.sock"
+
+    @property
+    def calibration_path(self) -> Path:
+        return self.cell.calibration_file or self.cell.state_dir / "calibration.json"
+
+    @property
+    def db_path(self) -> Path:
+        return self.cell.state_dir / "attempts.sqlite"
+
+    @property
+    def models_dir(self) -> Path:
+        return self.cell.state_dir / "models"
+
+
+def _env_dir(var: str, default: str) -> Path:
+    """systemd passes StateDirectory=/RuntimeDirectory= in these variables."""
+    value = os.environ.get(var, "")
+    return Path(value.split(":")[0]) if value else Path(default)
+
+
+def _describe(err: ValidationError, data: dict) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        value = e.get("input")
+        if e["type"] == "extra_forbidden":
+            lines.append(f"unknown key {loc!r} (value {value!r})")
+        else:
+            lines.append(f"{loc or '<root>'} = {value!r}: {e['msg']}")
+    return "; ".join(lines)
+
+
+def parse(data: dict, source: str = "<config>", overrides: dict | None = None) -> Config:
+    """Validate a config mapping; relative paths resolve against ``source``'s folder."""
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{source}: {_describe(err, data)}") from None
+    return cfg
+
+
+def load(path: str | os.PathLike, overrides: dict | None = None) -> Config:
+    """Read and validate a TOML config file; raise ConfigError naming key and value."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+    data = _resolve_paths(data, p.parent)
+    return parse(data, str(p), overrides)
+
+
+_PATH_KEYS = {
+    ("cell", "state_dir"), ("cell", "runtime_dir"), ("cell", "calibration_file"),
+    ("sim", "objects_file"), ("control", "socket"),
+}
+
+
+def _resolve_paths(data: dict, base: Path) -> dict:
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for sec, key in _PATH_KEYS:
+        v = out.get(sec, {}).get(key) if isinstance(out.get(sec), dict) else None
+        if isinstance(v, str) and v and not os.path.isabs(v):
+            out[sec][key] = str((base / v).resolve())
+    return out
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,259 @@
+"""The picking state machine: one pick, from frame to verdict.
+
+wait for material -> capture -> plan -> approach -> descend -> close ->
+lift -> verify -> throw -> record. A slip seen by the opening sensor during
+lift or throw aborts the pick and labels it a failure. Every phase has a
+timeout on the daemon's clock; all motion goes through the driver
+interfaces, so the same code drives the sim and a real cell.
+
+Conveyor tracking: a frame is paired with the belt encoder at capture; each
+motion target is shifted along +x by the belt travel from capture until the
+gripper gets there (predicted from the belt speed and the move time).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivers.gantry.base import MotionLimits, Pose
+from drivers.gripper.geometry import FingerGeometry
+from zenpickd.logs import get_logger
+
+log = get_logger("zenpickd.picking")
+
+
+class Phase(enum.Enum):
+    WAIT = "wait_for_material"
+    CAPTURE = "capture"
+    PLAN = "plan"
+    APPROACH = "approach"
+    DESCEND = "descend"
+    CLOSE = "close"
+    LIFT = "lift"
+    VERIFY = "verify"
+    THROW = "throw"
+    RECORD = "record"
+
+
+class PhaseTimeout(Exception):
+    """A phase did not finish within its timeout."""
+
+    def __init__(self, phase: Phase, timeout: float) -> None:
+        super().__init__(f"pick phase {phase.value} exceeded {timeout:g} s")
+        self.phase = phase
+
+
+@dataclass
+class PickSettings:
+    """The numbers of one pick (metres, seconds); see ``PickingConfig``."""
+
+    safe_z: float = 0.45
+    approach_clearance: float = 0.10
+    lift_height: float = 0.40
+    chute: tuple[float, float, float] = (0.75, -0.25, 0.5)
+    slip_opening: float = 0.012
+    phase_timeout: float = 10.0
+    z_min: float = -0.02
+
+
+@dataclass
+class PickResult:
+    """What one call of ``Picker.pick`` did.
+
+    verdict: "success" | "failure" (attempted; the label) | "nothing" (no
+    handle worth picking; no attempt made).
+    """
+
+    verdict: str
+    reason: str
+    handle: dict[str, float] | None = None
+    score: float | None = None
+    model_version: int | None = None
+    phases: dict[str, float] = field(default_factory=dict)
+    plan: Any = None
+    encoder_at_capture: float = 0.0
+    attempt_id: int | None = None
+
+    @property
+    def attempted(self) -> bool:
+        return self.verdict in ("success", "failure")
+
+
+def move_time(a: Pose, b: Pose, lim: MotionLimits) -> float:
+    """Minimal rest-to-rest time of a synchronised move (s), trapezoid per axis."""
+
+    def t(d: float, v: float, acc: float) -> float:
+        d = abs(d)
+        if d == 0:
+            return 0.0
+        return 2 * math.sqrt(d / acc) if d <= v * v / acc else d / v + v / acc
+
+    dyaw = abs(_wrap(b.yaw - a.yaw))
+    return max(
+        t(b.x - a.x, lim.v_xy, lim.a_xy),
+        t(b.y - a.y, lim.v_xy, lim.a_xy),
+        t(b.z - a.z, lim.v_z, lim.a_z),
+        t(dyaw, lim.v_yaw, lim.a_yaw),
+    )
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def gripper_yaw(angle: float, current: float) -> float:
+    """The yaw that realises closing direction ``angle``: the gripper is
+    symmetric, so angle and angle + pi are the same grasp; take the nearer."""
+    cands = [angle + k * math.pi for k in range(-2, 3)]
+    return min(cands, key=lambda c: abs(c - current))
+
+
+class Picker:
+    """Runs picks through the driver interfaces.
+
+    planner: has ``plan(depth, model, rng) -> Plan`` (``zenpickd.perception.pipeline``).
+    model_slot: has ``current()`` -> model or None (``zenpickd.learning.model``).
+    """
+
+    def __init__(self, *, camera, gantry, gripper, plc, clock, planner, model_slot,
+                 geometry: FingerGeometry, limits: MotionLimits, settings: PickSettings,
+                 rng: np.random.Generator, executor=None) -> None:
+        self.camera, self.gantry, self.gripper, self.plc = camera, gantry, gripper, plc
+        self.clock, self.planner, self.model_slot = clock, planner, model_slot
+        self.geometry, self.limits, self.s = geometry, limits, settings
+        self.rng, self.executor = rng, executor
+        self.phase: Phase = Phase.WAIT
+        self.belt_speed = 0.0
+        self._wall_phase: dict[str, float] = {}
+
+    # -- phases -----------------------------------------------------------
+    async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
+        self.phase = phase
+        t0 = self.clock.now()
+        w0 = time.perf_counter()
+        try:
+            # the drivers enforce phase_timeout on their own clock; this wall
+            # bound only catches a driver that does not return at all
+            return await asyncio.wait_for(coro, timeout=self.s.phase_timeout * 20 + 30)
+        except TimeoutError:
+            raise PhaseTimeout(phase, self.s.phase_timeout) from None
+        finally:
+            phases[phase.value] = phases.get(phase.value, 0.0) + (self.clock.now() - t0)
+            self._wall_phase[phase.value] = (
+                self._wall_phase.get(phase.value, 0.0) + time.perf_counter() - w0
+            )
+
+    async def _move(self, pose: Pose) -> Pose:
+        return await self.gantry.move_to(pose, timeout=self.s.phase_timeout)
+
+    async def _track(self, x: float, y: float, z: float, yaw: float, enc0: float) -> Pose:
+        """Move to (x, y, z) shifted by the belt travel since the capture."""
+        here = await self.gantry.pose()
+        travel = (await self.plc.belt_position()) - enc0
+        target = Pose(x + travel, y, z, yaw)
+        if self.belt_speed > 0:
+            for _ in range(2):  # predict where the handle is when we arrive
+                dt = move_time(here, target, self.limits)
+                target = Pose(x + travel + self.belt_speed * dt, y, z, yaw)
+        return await self._move(target)
+
+    async def pick(self) -> PickResult:
+        """One pick cycle; raises driver errors (DeviceError) for the supervisor."""
+        phases: dict[str, float] = {}
+        self._wall_phase = {}
+        cycle_t0 = self.clock.now()
+        # capture, paired with the encoder
+        enc_before = await self.plc.belt_position()
+        frame = await self._timed(Phase.CAPTURE, self.camera.capture(timeout=self.s.phase_timeout),
+                                  phases)
+        enc0 = 0.5 * (enc_before + await self.plc.belt_position())
+        model = self.model_slot.current() if self.model_slot is not None else None
+        loop = asyncio.get_running_loop()
+        w0 = time.perf_counter()
+        plan = await self._timed(
+            Phase.PLAN,
+            loop.run_in_executor(self.executor, self.planner.plan, frame.depth, model, self.rng),
+            phases,
+        )
+        plan_wall = time.perf_counter() - w0
+        choice = plan.choice
+        version = getattr(model, "version", None)
+        if choice.index is None:
+            return PickResult("nothing", choice.reason, phases=phases, plan=plan,
+                              model_version=version, encoder_at_capture=enc0)
+        h = dict(plan.chosen)
+        score = None if choice.score is None else float(choice.score)
+        res = PickResult("failure", "", handle=h, score=score, model_version=version,
+                         phases=phases, plan=plan, encoder_at_capture=enc0)
+        s = self.s
+        here = await self.gantry.pose()
+        yaw = gripper_yaw(h["angle"], here.yaw)
+        open_w = min(h["opening"] + h["extra"], self.geometry.max_opening)
+        # gantry z is the closed-tip height; at contact the tips (opening w)
+        # sit at the handle height
+        z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
+        z_pre = max(z_grip + s.approach_clearance, h["z"] + s.approach_clearance)
+
+        async def approach():
+            if here.z < s.safe_z - 1e-3:
+                await self._move(Pose(here.x, here.y, s.safe_z, here.yaw))
+            await self._track(h["x"], h["y"], s.safe_z, yaw, enc0)
+            await self.gripper.set_opening(open_w, timeout=s.phase_timeout)
+            await self._track(h["x"], h["y"], z_pre, yaw, enc0)
+
+        await self._timed(Phase.APPROACH, approach(), phases)
+        await self._timed(Phase.DESCEND, self._track(h["x"], h["y"], z_grip, yaw, enc0), phases)
+        closed = await self._timed(Phase.CLOSE,
+                                   self.gripper.set_opening(0.0, timeout=s.phase_timeout), phases)
+        if closed < s.slip_opening:
+            res.reason = "closed_on_nothing"
+            await self._timed(Phase.LIFT, self._lift(), phases)
+        else:
+            await self._timed(Phase.LIFT, self._lift(), phases)
+            w = await self._timed(Phase.VERIFY, self.gripper.opening(), phases)
+            if w < s.slip_opening:
+                res.reason = "slipped_in_lift"
+            else:
+                slipped = await self._timed(Phase.THROW, self._throw(), phases)
+                if slipped:
+                    res.reason = "slipped_in_throw"
+                else:
+                    res.verdict, res.reason = "success", "held_to_chute"
+        phases["cycle"] = self.clock.now() - cycle_t0
+        phases["plan_wall"] = plan_wall
+        return res
+
+    async def _lift(self) -> None:
+        p = await self.gantry.pose()
+        await self._move(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw))
+
+    async def _throw(self) -> bool:
+        """Carry to the chute watching the opening sensor; True if it slipped."""
+        cx, cy, cz = self.s.chute
+        p = await self.gantry.pose()
+        # two legs, the sensor read between them and before release
+        mid = Pose(0.5 * (p.x + cx), 0.5 * (p.y + cy), max(cz, p.z), p.yaw)
+        await self._move(mid)
+        if await self.gripper.opening() < self.s.slip_opening:
+            await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
+            return True
+        await self._move(Pose(cx, cy, cz, p.yaw))
+        if await self.gripper.opening() < self.s.slip_opening:
+            await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
+            return True
+        await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
+        return False
+
+    async def release_and_park(self, park: tuple[float, float, float]) -> None:
+        """Open the gripper above the belt and go to the park pose."""
+        p = await self.gantry.pose()
+        if p.z < self.s.safe_z:
+            await self._move(Pose(p.x, p.y, self.s.safe_z, p.yaw))
+        await self._move(Pose(park[0], park[1], park[2], 0.0))

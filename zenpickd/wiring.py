@@ -1,0 +1,138 @@
+"""Which driver backs which interface: chosen by config, built here only.
+
+``build_devices(cfg)`` returns the four devices and the clock. The sim
+backends share one pybullet world (and its clock, so the daemon runs
+faster than real time); wire backends import their modules lazily, so a
+cell without, say, OpenNI2 installed never imports it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from dataclasses import dataclass
+from typing import Any
+
+from drivers.clock import Clock, MonotonicClock
+from drivers.gantry.base import MotionLimits
+from zenpickd.config import Config, ConfigError
+
+# backend name -> "module:Class" per device kind
+BACKENDS: dict[str, dict[str, str]] = {
+    "camera": {
+        "sim": "drivers.camera.sim:SimCamera",
+        "replay": "drivers.camera.replay:ReplayCamera",
+        "openni2": "drivers.camera.openni2:OpenNI2Camera",
+    },
+    "gantry": {
+        "sim": "drivers.gantry.sim:SimGantry",
+        "canopen": "drivers.gantry.canopen402:CanopenGantry",
+        "serial": "drivers.gantry.grbl:GrblGantry",
+    },
+    "gripper": {
+        "sim": "drivers.gripper.sim:SimGripper",
+        "canopen": "drivers.gripper.canopen401:CanopenGripper",
+        "plc": "drivers.gripper.plc:PlcGripper",
+    },
+    "plc": {
+        "sim": "drivers.plc.sim:SimPlc",
+        "modbus": "drivers.plc.modbus:ModbusPlc",
+    },
+}
+
+
+@dataclass
+class Devices:
+    camera: Any
+    gantry: Any
+    gripper: Any
+    plc: Any
+    clock: Clock
+    world: Any = None
+    emulators: list | None = None
+
+    def items(self):
+        return {"camera": self.camera, "gantry": self.gantry, "gripper": self.gripper,
+                "plc": self.plc}.items()
+
+
+def limits_of(cfg: Config) -> MotionLimits:
+    g = cfg.gantry
+    return MotionLimits(v_xy=g.v_xy, a_xy=g.a_xy, v_z=g.v_z, a_z=g.a_z,
+                        v_yaw=g.v_yaw, a_yaw=g.a_yaw)
+
+
+def _load(kind: str, backend: str):
+    try:
+        target = BACKENDS[kind][backend]
+    except KeyError:
+        raise ConfigError(
+            f"{kind}.backend = {backend!r}: unknown; choose one of {sorted(BACKENDS[kind])}"
+        ) from None
+    mod, cls = target.split(":")
+    try:
+        return getattr(importlib.import_module(mod), cls)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"{kind}.backend = {backend!r}: {target} unavailable: {err}") from None
+
+
+def _construct(kind: str, cls, args: dict[str, Any], options: dict[str, Any]):
+    params = inspect.signature(cls).parameters
+    takes_kwargs = any(p.kind is p.VAR_KEYWORD for p in params.values())
+    for key in options:
+        if key not in params and not takes_kwargs:
+            raise ConfigError(
+                f"{kind}.options.{key} = {options[key]!r}: unknown option for {cls.__name__}"
+            )
+    kw = {k: v for k, v in args.items() if k in params or takes_kwargs}
+    try:
+        return cls(**kw, **options)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{kind}.options: {cls.__name__} refused them: {err}") from None
+
+
+def make_world(cfg: Config):
+    """The pybullet world for sim backends (one per daemon)."""
+    from drivers.gripper.geometry import FingerGeometry
+    from drivers.sim.waste import load_object_mix
+    from drivers.sim.world import World, WorldConfig
+
+    gg = cfg.gripper_geometry
+    wkw = dict(cfg.sim.world)
+    wkw.setdefault("gripper", FingerGeometry(**gg.model_dump()))
+    try:
+        wcfg = WorldConfig(**wkw)
+    except TypeError as err:
+        raise ConfigError(f"sim.world: {err}") from None
+    mix = load_object_mix(cfg.sim.objects_file) if cfg.sim.objects_file else None
+    if cfg.sim.objects is not None:
+        mix = _with_count(mix, cfg.sim.objects)
+    return World(wcfg, seed=cfg.sim.seed, objects=mix)
+
+
+def _with_count(mix, count: int):
+    from drivers.sim.waste import default_object_mix
+
+    mix = mix or default_object_mix()
+    return mix.model_copy(update={"count": count}) if hasattr(mix, "model_copy") else mix
+
+
+def build_devices(cfg: Config) -> Devices:
+    kinds = {"camera": cfg.camera, "gantry": cfg.gantry, "gripper": cfg.gripper, "plc": cfg.plc}
+    needs_world = any(d.backend == "sim" for d in kinds.values()) or any(
+        d.options.get("emulate") for d in kinds.values()
+    )
+    world = make_world(cfg) if needs_world else None
+    clock: Clock = MonotonicClock()
+    sim_everything = all(d.backend == "sim" for d in kinds.values())
+    if world is not None and sim_everything:
+        from drivers.sim.clock import SimClock
+
+        clock = SimClock(world)
+    args = {"world": world, "limits": limits_of(cfg), "clock": clock}
+    built = {}
+    for kind, dev in kinds.items():
+        cls = _load(kind, dev.backend)
+        opts = {k: v for k, v in dev.options.items() if k != "emulate"}
+        built[kind] = _construct(kind, cls, args, opts)
+    return Devices(clock=clock, world=world, **built)

@@ -19,6 +19,12 @@ class ConfigError(ValueError):
     """A configuration file could not be used; the message names key and value."""
 
 
+def _env_dir(var: str, default: str) -> Path:
+    """systemd passes StateDirectory=/RuntimeDirectory= in these variables."""
+    value = os.environ.get(var, "")
+    return Path(value.split(":")[0]) if value else Path(default)
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -140,18 +146,18 @@ class WatchdogConfig(_Strict):
 
 
 class Config(_Strict):
-    cell: CellConfig = CellConfig()
-    grid: GridConfig = GridConfig()
-    gripper_geometry: GripperGeometryConfig = GripperGeometryConfig()
-    camera: DeviceConfig = DeviceConfig()
-    gantry: GantryConfig = GantryConfig()
-    gripper: DeviceConfig = DeviceConfig()
-    plc: DeviceConfig = DeviceConfig()
-    sim: SimConfig = SimConfig()
-    picking: PickingConfig = PickingConfig()
-    learning: LearningConfig = LearningConfig()
-    control: ControlConfig = ControlConfig()
-    watchdog: WatchdogConfig = WatchdogConfig()
+    cell: CellConfig = Field(default_factory=CellConfig)
+    grid: GridConfig = Field(default_factory=GridConfig)
+    gripper_geometry: GripperGeometryConfig = Field(default_factory=GripperGeometryConfig)
+    camera: DeviceConfig = Field(default_factory=DeviceConfig)
+    gantry: GantryConfig = Field(default_factory=GantryConfig)
+    gripper: DeviceConfig = Field(default_factory=DeviceConfig)
+    plc: DeviceConfig = Field(default_factory=DeviceConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+    picking: PickingConfig = Field(default_factory=PickingConfig)
+    learning: LearningConfig = Field(default_factory=LearningConfig)
+    control: ControlConfig = Field(default_factory=ControlConfig)
+    watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
     @model_validator(mode="after")
@@ -178,12 +184,6 @@ class Config(_Strict):
     @property
     def models_dir(self) -> Path:
         return self.cell.state_dir / "models"
-
-
-def _env_dir(var: str, default: str) -> Path:
-    """systemd passes StateDirectory=/RuntimeDirectory= in these variables."""
-    value = os.environ.get(var, "")
-    return Path(value.split(":")[0]) if value else Path(default)
 
 
 def _describe(err: ValidationError, data: dict) -> str:

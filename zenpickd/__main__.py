@@ -18,6 +18,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--state-dir", default=None, help="override cell.state_dir")
     ap.add_argument("--progress", action="store_true",
                     help="live one-line progress on stderr, logs to state_dir/zenpickd.log")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set cell.mode=clean (TOML value)")
     ap.add_argument("--report", action="store_true",
                     help="on exit, print a summary and write the learning-curve PNG")
     args = ap.parse_args(argv)
@@ -27,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.state_dir is not None:
         overrides.setdefault("cell", {})["state_dir"] = args.state_dir
     try:
+        for item in args.set:
+            overrides = cfgmod.merge(overrides, cfgmod.parse_override(item))
         cfg = cfgmod.load(args.config, overrides)
     except cfgmod.ConfigError as err:
         print(f"zenpickd: config refused: {err}", file=sys.stderr)

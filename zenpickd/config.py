@@ -201,7 +201,7 @@ def _describe(err: ValidationError, data: dict) -> str:
 def parse(data: dict, source: str = "<config>", overrides: dict | None = None) -> Config:
     """Validate a config mapping; relative paths resolve against ``source``'s folder."""
     if overrides:
-        data = _merge(data, overrides)
+        data = merge(data, overrides)
     try:
         cfg = Config.model_validate(data)
     except ValidationError as err:
@@ -237,11 +237,31 @@ def _resolve_paths(data: dict, base: Path) -> dict:
     return out
 
 
-def _merge(a: dict, b: dict) -> dict:
+def parse_override(item: str) -> dict:
+    """``"cell.mode=clean"`` -> ``{"cell": {"mode": "clean"}}``; the value is read
+    as TOML (numbers, booleans, arrays, quoted strings) or else taken as a string."""
+    key, sep, raw = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"override {item!r}: expected KEY=VALUE")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    out: dict = {}
+    node = out
+    parts = key.strip().split(".")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+    return out
+
+
+def merge(a: dict, b: dict) -> dict:
+    """``b`` laid over ``a``, tables merged key by key."""
     out = dict(a)
     for k, v in b.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
+            out[k] = merge(out[k], v)
         else:
             out[k] = v
     return out

@@ -79,6 +79,9 @@ class Supervisor:
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
         self._store_pool = ThreadPoolExecutor(1, thread_name_prefix="store")
         self._tasks: list[asyncio.Task] = []
+        self.observers: list = []
+        """Callables ``f(supervisor, PickResult)`` run after every pick (tools use
+        them to score experiments against the sim's ground truth)."""
         self.rng = np.random.default_rng(cfg.picking.seed)
         self.control = ControlServer(cfg.socket_path, cfg.control.mode)
         for name in ("status", "start", "stop", "pause", "resume", "calibrate",
@@ -391,6 +394,11 @@ class Supervisor:
 
     async def _after_pick(self, res: PickResult) -> None:
         d = self.devices
+        for fn in self.observers:
+            try:
+                fn(self, res)
+            except Exception:
+                log.exception("observer_failed")
         if not res.attempted:
             log.info("nothing_to_pick", reason=res.reason, mode=self.mode)
             if self.mode == "clean":

@@ -1,0 +1,47 @@
+"""Gripper backend on the simulated world's force-limited fingers."""
+
+from __future__ import annotations
+
+from drivers.errors import DeviceLost, DeviceRefused
+from drivers.gripper.base import Gripper
+from drivers.health import Health, HealthState
+from drivers.sim.lockstep import advance, advance_until
+
+
+class SimGripper(Gripper):
+    """Commands the opening and reads the noisy opening sensor.
+
+    ``set_opening`` steps the world until the fingers settle or stall on an
+    object (the device's 'in motion' bit clears), then returns the sensed
+    opening. Timeouts are in simulated seconds.
+    """
+
+    def __init__(self, world, name: str = "gripper") -> None:
+        self.world = world
+        self.name = name
+        self._connected = False
+
+    async def connect(self) -> None:
+        self._connected = True
+
+    async def set_opening(self, opening: float, timeout: float = 2.0) -> float:
+        if not self._connected:
+            raise DeviceLost(self.name, "not connected (call connect() first)")
+        mx = self.world.config.gripper.geometry.max_opening
+        if not 0.0 <= opening <= mx:
+            raise DeviceRefused(self.name, f"opening {opening:.4g} m outside [0, {mx:.4g}] m")
+        self.world.set_gripper_opening(opening)
+        await advance(self.world, 2 * self.world.config.physics_dt)
+        await advance_until(self.world, lambda: not self.world.gripper_busy, timeout, self.name,
+                            f"set opening {opening:.4g} m")
+        return await self.opening()
+
+    async def opening(self) -> float:
+        if not self._connected:
+            raise DeviceLost(self.name, "not connected (call connect() first)")
+        return self.world.gripper_opening()
+
+    def health(self) -> Health:
+        if not self._connected:
+            return Health(HealthState.OFFLINE, "not connected")
+        return Health(HealthState.OK)

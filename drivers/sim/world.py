@@ -1,0 +1,699 @@
+"""The simulated picking cell: belt, waste, gantry gripper, camera, chute.
+
+``World`` is the one facade every simulated device (sim backends, wire
+emulators) talks to. It owns a private pybullet client (DIRECT by default),
+so several worlds can live in one process. Every facade call and ``step``
+hold ``world.lock``. Units: metres, radians, seconds; gantry frame (x along
+travel, y across, z up, belt surface z = 0).
+
+Decisions (measured, see docs/sim.md):
+- Belt: a heavy dynamic slab whose pose is reset and whose velocity is set
+  to the belt speed every sub-step, so friction carries objects and whole
+  piles; when the belt stands still the slab is made static so resting
+  bodies can sleep (the main speed lever).
+- Gripper: two finger bodies, each pulled to its pose by a fixed constraint
+  whose force is limited to the grip force, so fingers stop on objects
+  (compliant, force-limited, position-controlled). Holding is decided by a
+  grasp model from the finger contacts (normals, contact patch, lever arm of
+  the mass, gripper acceleration); see ``grasp_capacity``.
+- Merry-go-round: objects in the chute, on the floor or off the belt end are
+  parked (static, far away) and re-dropped upstream after ``return_delay``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from pybullet_utils import bullet_client
+
+from drivers.camera.base import Intrinsics
+from drivers.sim.config import WorldConfig
+from drivers.sim.kinematics import AXES, GantryModel
+from drivers.sim.waste import ObjectMix, WasteSpec, generate, random_orientation
+
+G = 9.81
+_PARK_Z = -50.0
+_BELT_MASS = 1e5
+_PARKED = ("in_chute", "floor", "lost", "cleared")
+
+
+@dataclass
+class _Obj:
+    body: int
+    spec: WasteSpec
+    inertia: tuple[float, float, float]
+    where: str = "working"  # working upstream downstream held in_chute floor lost cleared
+    parked_until: float | None = None
+    in_chute: int = 0
+    lost: int = 0
+    returned: int = 0
+    frozen: bool = False
+
+
+@dataclass
+class _Grasp:
+    body: int
+    cid: int
+    rel_pos: tuple
+    rel_orn: tuple
+    capacity_force: float
+    capacity_torque: float
+    arm: float
+    luck: float
+
+
+def grasp_capacity(
+    normals: list[np.ndarray], patches: list[float], edge: bool, mu: float, force: float,
+) -> tuple[float, float]:
+    """Holding capacity of a two-finger grasp.
+
+    normals: per finger, the mean contact normal on the object (3,), pointing
+    from the object to the finger (unit). patches: per finger, contact patch
+    size (m). edge: contacts within 6 mm of the object's top. mu: finger-object
+    friction; force: squeeze per finger (N).
+
+    Each finger holds ``F (mu cos a - sin a)`` where ``a`` is the elevation of
+    the contact normal (a surface that faces upward, or a finger swung open on
+    its arc, squeezes the object out downward). Returns (force capacity N,
+    torsional capacity N m about the grasp axis = mu F * patch per finger).
+    """
+    cap_f = 0.0
+    for n in normals:
+        a = math.asin(float(np.clip(n[2], -1.0, 1.0)))
+        cap_f += max(0.0, force * (mu * math.cos(a) - math.sin(a)))
+    patch = sum(min(max(pt, 0.003), 0.03) for pt in patches)
+    cap_t = mu * force * patch * (0.3 if edge else 1.0)
+    return cap_f, cap_t
+
+
+class World:
+    """The simulated cell. See the module docstring; the facade is the contract."""
+
+    def __init__(self, config: WorldConfig | None = None, seed: int = 0,
+                 objects: ObjectMix | None = None) -> None:
+        self.config = cfg = config or WorldConfig()
+        self.seed = seed
+        self.lock = threading.RLock()
+        ss = np.random.SeedSequence(seed)
+        r_drop, r_cam, r_sens, r_grasp = (np.random.default_rng(s) for s in ss.spawn(4))
+        self._rng_drop, self._rng_cam = r_drop, r_cam
+        self._rng_sens, self._rng_grasp = r_sens, r_grasp
+        self._pb = bullet_client.BulletClient(connection_mode=p.GUI if cfg.gui else p.DIRECT)
+        pb = self._pb
+        pb.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt,
+                                     numSolverIterations=cfg.solver_iterations,
+                                     deterministicOverlappingPairs=1)
+        pb.setGravity(0, 0, -G)
+        self._steps = 0
+        self._t_cmd = 0.0
+        self._belt_speed = 0.0
+        self._belt_pos = 0.0
+        self.estop = False
+        self.chute_count = 0
+        self.plc_watchdog_s: float | None = None
+        self._last_feed = 0.0
+        self._build_belt()
+        self.gantry = GantryModel(limits=self._limits_dict())
+        self.gantry.position.update(dict(zip(AXES, cfg.park.as_tuple(), strict=True)))
+        self._build_gripper()
+        self._build_camera()
+        self._objs: dict[int, _Obj] = {}
+        self._grasp: _Grasp | None = None
+        self._rejected: int | None = None   # body whose grasp failed the model, until reopened
+        self._prev_vel = np.zeros(3)
+        self._acc = np.zeros(3)
+        mix = objects if objects is not None else ObjectMix.load()
+        self._mix = mix
+        specs = generate(mix, self._rng_drop)
+        self._drop_pile(specs)
+        if specs and cfg.settle_s > 0:
+            self.step(cfg.settle_s)
+
+    # ------------------------------------------------------------------ build
+    def _limits_dict(self) -> dict[str, tuple[float, float]]:
+        lim = self.config.limits
+        return {"x": (lim.v_xy, lim.a_xy), "y": (lim.v_xy, lim.a_xy), "z": (lim.v_z, lim.a_z),
+                "yaw": (lim.v_yaw, lim.a_yaw)}
+
+    def _build_belt(self) -> None:
+        b = self.config.belt
+        pb = self._pb
+        self._belt_he = (0.5 * (b.x_end - b.x_start), 0.5 * (b.y_max - b.y_min), 0.05)
+        self._belt_home = (0.5 * (b.x_start + b.x_end), 0.5 * (b.y_min + b.y_max), -0.05)
+        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=self._belt_he)
+        self._belt = pb.createMultiBody(0.0, cs, -1, self._belt_home)
+        pb.changeDynamics(self._belt, -1, lateralFriction=b.friction, restitution=0.0)
+        self._belt_inertia = pb.getDynamicsInfo(self._belt, -1)[2]
+        self._belt_dynamic = False
+        # the parking lot: a static shelf far below, parked objects are static too
+        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=(5, 5, 0.1))
+        pb.createMultiBody(0.0, cs, -1, (0, 0, _PARK_Z - 0.1))
+
+    def _build_gripper(self) -> None:
+        g = self.config.gripper
+        geo = g.geometry
+        pb = self._pb
+        he = (0.5 * geo.finger_thickness, 0.5 * geo.finger_width, 0.5 * geo.finger_length)
+        self._fingers = []
+        self._finger_cids = []
+        self._w_cmd = 0.0
+        self.gripper_target = 0.0
+        for s in (-1.0, 1.0):
+            cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=he)
+            pos, orn = self._finger_pose(s, 0.0)
+            body = pb.createMultiBody(g.finger_mass, cs, -1, pos, orn)
+            pb.changeDynamics(body, -1, lateralFriction=g.finger_friction,
+                              activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING)
+            cid = pb.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), pos,
+                                      childFrameOrientation=orn)
+            pb.changeConstraint(cid, pos, orn, maxForce=g.force)
+            self._fingers.append(body)
+            self._finger_cids.append(cid)
+        pb.setCollisionFilterPair(self._fingers[0], self._fingers[1], -1, -1, 0)
+        # the head above the hinge: rendered, not colliding (kinematic)
+        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=(0.06, 0.06, 0.05))
+        self._head = pb.createMultiBody(0.0, cs, -1, self._head_pos())
+        pb.setCollisionFilterGroupMask(self._head, -1, 0, 0)
+
+    def _gripper_frame(self) -> tuple[np.ndarray, float]:
+        pos = self.gantry.position
+        return np.array([pos["x"], pos["y"], pos["z"]]), pos["yaw"]
+
+    def _head_pos(self) -> tuple[float, float, float]:
+        c, _ = self._gripper_frame()
+        top = c[2] + self.config.gripper.geometry.finger_length + 0.05
+        return (float(c[0]), float(c[1]), float(top))
+
+    def _finger_pose(self, s: float, w: float) -> tuple[tuple, tuple]:
+        """Pose of finger ``s`` (-1 or +1) at opening ``w``: tip inner face at
+        s*w/2 along the closing direction, lifted on the arc."""
+        geo = self.config.gripper.geometry
+        c, yaw = self._gripper_frame()
+        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        th = float(geo.angle(w))
+        tip = c + d * s * (0.5 * w + 0.5 * geo.finger_thickness)
+        tip[2] += float(geo.lift(w))
+        axis = -s * math.sin(th) * d + np.array([0.0, 0.0, math.cos(th)])
+        centre = tip + 0.5 * geo.finger_length * axis
+        orn = self._pb.getQuaternionFromEuler((0.0, -s * th, yaw))
+        return tuple(float(v) for v in centre), orn
+
+    def _build_camera(self) -> None:
+        cc = self.config.camera
+        eye, tgt = np.array(cc.position, float), np.array(cc.target, float)
+        f = tgt - eye
+        f /= np.linalg.norm(f)
+        right = np.cross(f, (0.0, 0.0, 1.0))
+        right /= np.linalg.norm(right)
+        down = np.cross(f, right)
+        pose = np.eye(4)
+        pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, f, eye
+        self.camera_pose = pose
+        fy = 0.5 * cc.height / math.tan(math.radians(cc.fov_v_deg) / 2)
+        self.camera_intrinsics = Intrinsics(cc.width, cc.height, fy, fy,
+                                            0.5 * cc.width - 0.5, 0.5 * cc.height - 0.5)
+        self._near, self._far = 0.3 * cc.min_range, cc.max_range * 1.2
+        self._view = self._pb.computeViewMatrix(tuple(eye), tuple(tgt), tuple(-down))
+        self._proj = self._pb.computeProjectionMatrixFOV(cc.fov_v_deg, cc.width / cc.height,
+                                                         self._near, self._far)
+
+    # ------------------------------------------------------------------ objects
+    def _create_body(self, spec: WasteSpec, pos, orn) -> int:
+        pb = self._pb
+        if len(spec.parts) == 1 and spec.parts[0].geom == "hull":
+            cs = pb.createCollisionShape(p.GEOM_MESH, vertices=spec.parts[0].vertices.tolist())
+            com = (0.0, 0.0, 0.0)
+        else:
+            vols = np.array([np.prod(pt.half_extents) for pt in spec.parts])
+            offs = np.array([pt.offset for pt in spec.parts])
+            com_v = (vols[:, None] * offs).sum(0) / vols.sum()
+            cs = pb.createCollisionShapeArray(
+                [p.GEOM_BOX] * len(spec.parts),
+                halfExtents=[list(pt.half_extents) for pt in spec.parts],
+                collisionFramePositions=[list(o - com_v) for o in offs],
+            )
+            com = (0.0, 0.0, 0.0)
+        body = pb.createMultiBody(spec.mass, cs, -1, pos, orn, baseInertialFramePosition=com)
+        act = p.ACTIVATION_STATE_ENABLE_SLEEPING if self.config.sleeping else \
+            p.ACTIVATION_STATE_DISABLE_SLEEPING
+        pb.changeDynamics(body, -1, lateralFriction=spec.friction, restitution=0.05,
+                          rollingFriction=0.002, spinningFriction=0.002,
+                          linearDamping=0.05, angularDamping=0.1, activationState=act)
+        return body
+
+    def _drop_pile(self, specs: list[WasteSpec]) -> None:
+        """Drop objects into ``mix.piles`` random piles in the pile region: each
+        object at a random spot near a pile centre, just above whatever was
+        placed there before (by bounding box), then let physics settle them."""
+        rng = self._rng_drop
+        (x0, x1), (y0, y1) = self.config.pile_region
+        n_p = self._mix.piles
+        centres = np.column_stack([rng.uniform(x0, x1, n_p), rng.uniform(y0, y1, n_p)])
+        spread = 0.5 * min(x1 - x0, y1 - y0) / math.sqrt(n_p)
+        boxes: list[tuple[float, float, float, float, float]] = []
+        for spec in specs:
+            c = centres[rng.integers(n_p)]
+            xy = np.clip(c + rng.normal(scale=spread, size=2), (x0, y0), (x1, y1))
+            r = 0.5 * max(spec.extent)
+            top = 0.0
+            for bx, by, br, _bz0, bz1 in boxes:
+                if abs(bx - xy[0]) < br + r and abs(by - xy[1]) < br + r:
+                    top = max(top, bz1)
+            z = top + 0.5 * max(spec.extent) + 0.01
+            orn = random_orientation(rng, flat=spec.kind in ("sheet", "wood", "metal"))
+            body = self._create_body(spec, (float(xy[0]), float(xy[1]), z), orn)
+            self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
+            boxes.append((float(xy[0]), float(xy[1]), r, z - r, z + r))
+
+    def add_object(self, spec: WasteSpec, pos, yaw: float = 0.0) -> int:
+        """Place one object (for tests and experiments); returns its id."""
+        with self.lock:
+            orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
+            body = self._create_body(spec, tuple(float(v) for v in pos), orn)
+            self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
+            return body
+
+    def _park(self, o: _Obj, where: str, hold: bool = False) -> None:
+        pb = self._pb
+        if self._grasp is not None and self._grasp.body == o.body:
+            self._release()
+        k = list(self._objs).index(o.body)
+        pb.resetBasePositionAndOrientation(o.body, (-4.5 + 0.5 * (k % 19), -4.5 + 0.5 * (k // 19),
+                                                    _PARK_Z + 0.3), (0, 0, 0, 1))
+        pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+        pb.changeDynamics(o.body, -1, mass=0.0)
+        o.frozen = False
+        o.where = where
+        o.parked_until = None if hold else self.t + self.config.return_delay
+        if where == "in_chute":
+            o.in_chute += 1
+            self.chute_count += 1
+        elif where in ("floor", "lost"):
+            o.lost += 1
+
+    def _return(self, o: _Obj) -> None:
+        """Merry-go-round: re-drop ``o`` at a random spot upstream."""
+        b = self.config.belt
+        rng = self._rng_drop
+        pos = (float(rng.uniform(b.x_start + 0.25, b.work_x0 - 0.25)),
+               float(rng.uniform(b.y_min + 0.15, b.y_max - 0.15)),
+               float(rng.uniform(0.2, 0.35)))
+        orn = random_orientation(rng, flat=o.spec.kind in ("sheet", "wood", "metal"))
+        pb = self._pb
+        pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
+        pb.resetBasePositionAndOrientation(o.body, pos, orn)
+        pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+        o.where, o.parked_until = "upstream", None
+        o.returned += 1
+
+    def clear_belt(self, hold: bool = True) -> None:
+        """Test helper: take every object off the belt (as if the belt ran
+        empty). ``hold``: keep them (and those already parked) parked until
+        ``release_parked``."""
+        with self.lock:
+            for o in self._objs.values():
+                if o.where in _PARKED:
+                    if hold:
+                        o.parked_until = None
+                else:
+                    self._park(o, "cleared", hold=hold)
+
+    def release_parked(self) -> None:
+        """Let held-back parked objects return by the merry-go-round."""
+        with self.lock:
+            for o in self._objs.values():
+                if o.parked_until is None and o.where in _PARKED:
+                    o.parked_until = self.t + self.config.return_delay
+
+    # ------------------------------------------------------------------ time
+    @property
+    def t(self) -> float:
+        """Simulated time, seconds."""
+        return self._steps * self.config.physics_dt
+
+    def step(self, dt: float) -> None:
+        """Advance physics, belt, gantry and gripper by ``dt`` simulated seconds."""
+        if dt < 0:
+            raise ValueError(f"step dt {dt} s < 0")
+        with self.lock:
+            h = self.config.physics_dt
+            self._t_cmd = max(self._t_cmd, self.t) + dt
+            n = math.floor((self._t_cmd - self.t) / h + 0.5)
+            for _ in range(n):
+                self._substep()
+
+    def run_realtime(self, stop_event: threading.Event, rate: float = 1.0,
+                     chunk: float = 0.01) -> None:
+        """Step the world against the wall clock (``rate`` sim s per wall s)
+        until ``stop_event`` is set; for wire emulators in threads. The wall
+        clock paces the stepping only; physics steps stay fixed."""
+        w0, t0 = time.monotonic(), self.t
+        while not stop_event.is_set():
+            lag = t0 + rate * (time.monotonic() - w0) - self.t
+            if lag > 0:
+                self.step(min(lag, chunk))
+            else:
+                stop_event.wait(min(chunk, -lag / rate))
+
+    def _substep(self) -> None:
+        cfg = self.config
+        h = cfg.physics_dt
+        pb = self._pb
+        if self.estop:
+            self.gantry.halt()
+            self._belt_speed = 0.0
+        if (self.plc_watchdog_s is not None and self._belt_speed > 0
+                and self.t - self._last_feed > self.plc_watchdog_s):
+            self._belt_speed = 0.0
+        v_prev = np.array([self.gantry.velocity()[a] for a in ("x", "y", "z")])
+        self.gantry.step(h)
+        v_now = np.array([self.gantry.velocity()[a] for a in ("x", "y", "z")])
+        self._acc = (v_now - v_prev) / h
+        # finger valve: the commanded opening ramps to the target
+        dw = self.gripper_target - self._w_cmd
+        step = cfg.gripper.speed * h
+        self._w_cmd += max(-step, min(step, dw))
+        for s, cid in zip((-1.0, 1.0), self._finger_cids, strict=True):
+            pos, orn = self._finger_pose(s, self._w_cmd)
+            pb.changeConstraint(cid, pos, orn, maxForce=cfg.gripper.force)
+        pb.resetBasePositionAndOrientation(self._head, self._head_pos(), (0, 0, 0, 1))
+        self._drive_belt()
+        if self._grasp is not None:
+            gp, go = self._gripper_pose_world()
+            wp, wo = pb.multiplyTransforms(gp, go, self._grasp.rel_pos, self._grasp.rel_orn)
+            pb.changeConstraint(self._grasp.cid, wp, wo, maxForce=2000.0)
+        pb.stepSimulation()
+        self._steps += 1
+        self._belt_pos += self._belt_speed * h
+        self._grasp_logic()
+        if self._steps % 4 == 0:
+            self._bookkeeping()
+
+    def _drive_belt(self) -> None:
+        pb = self._pb
+        v = self._belt_speed
+        if v > 0 and not self._belt_dynamic:
+            self._thaw_all()
+            pb.changeDynamics(self._belt, -1, mass=_BELT_MASS)
+            pb.changeDynamics(self._belt, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING)
+            self._belt_dynamic = True
+            for o in self._objs.values():   # wake resting bodies on the belt
+                if o.parked_until is None and o.where in ("working", "upstream", "downstream"):
+                    pb.changeDynamics(o.body, -1,
+                                      activationState=p.ACTIVATION_STATE_WAKE_UP)
+        if self._belt_dynamic:
+            pb.resetBasePositionAndOrientation(self._belt, self._belt_home, (0, 0, 0, 1))
+            pb.resetBaseVelocity(self._belt, (v, 0.0, 0.0), (0, 0, 0))
+            if v == 0.0:
+                pb.changeDynamics(self._belt, -1, mass=0.0)
+                pb.changeDynamics(self._belt, -1,
+                                  activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING)
+                self._belt_dynamic = False
+
+    # ------------------------------------------------------------------ gripper
+    def _gripper_pose_world(self):
+        c, yaw = self._gripper_frame()
+        return tuple(float(v) for v in c), self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
+
+    def set_gripper_opening(self, target_m: float) -> None:
+        """Command the opening (m), clipped to [0, max_opening]."""
+        with self.lock:
+            mx = self.config.gripper.geometry.max_opening
+            self.gripper_target = float(min(max(target_m, 0.0), mx))
+
+    def _opening_true(self) -> float:
+        pb = self._pb
+        geo = self.config.gripper.geometry
+        _, yaw = self._gripper_frame()
+        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        tips = []
+        for body in self._fingers:
+            pos, orn = pb.getBasePositionAndOrientation(body)
+            R = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            tips.append(np.array(pos) - 0.5 * geo.finger_length * R[:, 2])
+        return max(0.0, float(np.dot(tips[1] - tips[0], d)) - geo.finger_thickness)
+
+    def gripper_opening(self) -> float:
+        """The opening sensor: tip-to-tip opening (m) with Gaussian noise."""
+        with self.lock:
+            w = self._opening_true() + self._rng_sens.normal(0.0, self.config.gripper.sensor_noise)
+            return float(max(0.0, w))
+
+    @property
+    def gripper_busy(self) -> bool:
+        """True while the finger valve still ramps or the fingers still move
+        (the I/O node's 'in motion' bit)."""
+        with self.lock:
+            if abs(self._w_cmd - self.gripper_target) > 1e-6:
+                return True
+            vs = [np.linalg.norm(self._pb.getBaseVelocity(b)[0]) for b in self._fingers]
+            g = self.gantry.velocity()
+            vg = math.hypot(math.hypot(g["x"], g["y"]), g["z"])
+            return max(vs) > vg + 0.01
+
+    def _grasp_logic(self) -> None:
+        w = self._opening_true()
+        if self._grasp is not None:
+            if self.gripper_target > w + 0.005:
+                self._release()
+                return
+            g = self._grasp
+            o = self._objs[g.body]
+            a = self._acc + np.array([0.0, 0.0, G])
+            need_f = o.spec.mass * float(np.linalg.norm(a))
+            if need_f > g.capacity_force * g.luck or need_f * g.arm > g.capacity_torque * g.luck:
+                self._release()
+                self._rejected = g.body
+            return
+        if self.gripper_target > w + 0.005:   # opening: a new grasp may be tried
+            self._rejected = None
+            return
+        if self._w_cmd > w - 0.003:           # not squeezing anything
+            return
+        pb = self._pb
+        c0 = pb.getContactPoints(bodyA=self._fingers[0])
+        if not c0:
+            return
+        c1 = pb.getContactPoints(bodyA=self._fingers[1])
+        both = {c[2] for c in c0} & {c[2] for c in c1} & set(self._objs)
+        if not both:
+            return
+        body = max(both, key=lambda b: self._objs[b].spec.mass)
+        if body == self._rejected:
+            return
+        self._try_attach(body, [c for c in c0 if c[2] == body], [c for c in c1 if c[2] == body])
+
+    def _try_attach(self, body: int, c0: list, c1: list) -> None:
+        pb = self._pb
+        o = self._objs[body]
+        cfg = self.config.gripper
+        normals, patches, mids = [], [], []
+        for cs in (c0, c1):
+            n = np.mean([c[7] for c in cs], axis=0)    # normal on B (object) toward A (finger)
+            normals.append(n / (np.linalg.norm(n) + 1e-12))
+            pts = np.array([c[6] for c in cs])         # positionOnB (object surface)
+            patches.append(float(np.ptp(pts, axis=0).max()) if len(pts) > 1 else 0.0)
+            mids.append(pts.mean(axis=0))
+        aabb = pb.getAABB(body)
+        z_top = aabb[1][2]
+        edge = max(m[2] for m in mids) > z_top - 0.006
+        cap_f, cap_t = grasp_capacity(normals, patches, edge, o.spec.friction, cfg.force)
+        com = np.array(pb.getBasePositionAndOrientation(body)[0])
+        axis = mids[1] - mids[0]
+        axis[2] = 0.0
+        axis /= np.linalg.norm(axis) + 1e-12
+        perp = np.cross(axis, (0.0, 0.0, 1.0))
+        arm = abs(float(np.dot(com - 0.5 * (mids[0] + mids[1]), perp)))
+        luck = float(np.exp(self._rng_grasp.normal(0.0, 0.25)))
+        need = o.spec.mass * G
+        if need > cap_f * luck or need * arm > cap_t * luck:
+            self._rejected = body
+            return
+        gp, go = self._gripper_pose_world()
+        op, oo = pb.getBasePositionAndOrientation(body)
+        ip, io = pb.invertTransform(gp, go)
+        rp, ro = pb.multiplyTransforms(ip, io, op, oo)
+        cid = pb.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), op,
+                                  childFrameOrientation=oo)
+        pb.changeConstraint(cid, op, oo, maxForce=2000.0)
+        self._grasp = _Grasp(body, cid, rp, ro, cap_f, cap_t, arm, luck)
+        o.where = "held"
+
+    def _release(self) -> None:
+        g = self._grasp
+        if g is None:
+            return
+        self._pb.removeConstraint(g.cid)
+        self._grasp = None
+        o = self._objs[g.body]
+        if o.where == "held":
+            o.where = "working"
+
+    # ------------------------------------------------------------------ belt / plc
+    def set_belt_speed(self, v: float) -> None:
+        """Belt speed (m/s, 0 <= v <= max_speed); ignored (stays 0) under e-stop."""
+        mx = self.config.belt.max_speed
+        if not 0.0 <= v <= mx:
+            raise ValueError(f"belt speed {v} m/s not in [0, {mx}]")
+        with self.lock:
+            self._belt_speed = 0.0 if self.estop else float(v)
+
+    @property
+    def belt_speed(self) -> float:
+        return self._belt_speed
+
+    @property
+    def belt_position(self) -> float:
+        """Belt encoder: metres travelled since start."""
+        return self._belt_pos
+
+    def feed_plc_watchdog(self) -> None:
+        """The PLC dead-man: with ``plc_watchdog_s`` set, the belt halts when
+        this is not called for that long (sim time)."""
+        with self.lock:
+            self._last_feed = self.t
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _bookkeeping(self) -> None:
+        b, ch = self.config.belt, self.config.chute
+        pb = self._pb
+        tip, _ = self._gripper_frame()
+        for o in self._objs.values():
+            if o.where in _PARKED:
+                if o.parked_until is not None and self.t >= o.parked_until:
+                    self._return(o)
+                continue
+            if o.where == "held":
+                continue
+            x, y, z = pb.getBasePositionAndOrientation(o.body)[0]
+            if self.config.freeze_distance > 0:
+                self._freeze_lever(o, np.array([x, y, z]), tip)
+            if z < -0.06:
+                if ch.x[0] <= x <= ch.x[1] and ch.y[0] <= y <= ch.y[1]:
+                    self._park(o, "in_chute")
+                elif x > b.x_end:
+                    self._park(o, "lost")
+                else:
+                    self._park(o, "floor")
+            elif x < b.work_x0:
+                o.where = "upstream"
+            elif x > b.work_x1:
+                o.where = "downstream"
+            else:
+                o.where = "working"
+
+    def _freeze_lever(self, o: _Obj, pos: np.ndarray, tip: np.ndarray) -> None:
+        """Speed lever: while the belt stands, an object at rest farther than
+        ``freeze_distance`` from the gripper tip is made static; it thaws when
+        the gripper comes within 0.75 of that distance or the belt runs."""
+        pb = self._pb
+        d = float(np.linalg.norm(pos - tip))
+        lim = self.config.freeze_distance
+        if o.frozen:
+            if self._belt_speed > 0 or d < 0.75 * lim:
+                pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
+                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+                o.frozen = False
+            return
+        if self._belt_speed > 0 or d < lim:
+            return
+        v, w = pb.getBaseVelocity(o.body)
+        if sum(c * c for c in v) < 4e-4 and sum(c * c for c in w) < 0.05:
+            pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+            pb.changeDynamics(o.body, -1, mass=0.0)
+            o.frozen = True
+
+    def _thaw_all(self) -> None:
+        for o in self._objs.values():
+            if o.frozen:
+                self._pb.changeDynamics(o.body, -1, mass=o.spec.mass,
+                                        localInertiaDiagonal=o.inertia)
+                o.frozen = False
+
+    # ------------------------------------------------------------------ camera
+    def render_depth(self) -> tuple[np.ndarray, float]:
+        """Render the depth camera: ((H, W) float32 metres, 0 = invalid; t)."""
+        with self.lock:
+            cc = self.config.camera
+            _, _, _, zbuf, _ = self._pb.getCameraImage(
+                cc.width, cc.height, self._view, self._proj, renderer=p.ER_TINY_RENDERER,
+                flags=p.ER_NO_SEGMENTATION_MASK)
+            t = self.t
+            zb = np.asarray(zbuf, dtype=np.float64).reshape(cc.height, cc.width)
+            rng = self._rng_cam
+        n, f = self._near, self._far
+        z = f * n / (f - (f - n) * zb)
+        valid = (zb < 1.0 - 1e-7) & (z >= cc.min_range) & (z <= cc.max_range)
+        # grazing angles: surface normal from back-projected neighbours vs. the ray
+        K = self.camera_intrinsics
+        u = (np.arange(cc.width) - K.cx) / K.fx
+        v = (np.arange(cc.height) - K.cy) / K.fy
+        X = z * u[None, :]
+        Y = z * v[:, None]
+        P = np.stack([X, Y, z], axis=-1)
+        du = np.zeros_like(P)
+        dv = np.zeros_like(P)
+        du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+        dv[1:-1] = P[2:] - P[:-2]
+        nrm = np.cross(du, dv)
+        norms = np.linalg.norm(nrm, axis=-1) * np.linalg.norm(P, axis=-1) + 1e-12
+        cosang = np.abs((nrm * P).sum(-1)) / norms
+        valid &= ~(cosang < math.cos(math.radians(cc.grazing_deg)))
+        valid &= rng.random(z.shape) >= cc.dropout
+        noisy = z + rng.normal(size=z.shape) * (cc.noise_k * z * z)
+        noisy = np.round(noisy / cc.quantum) * cc.quantum
+        out = np.where(valid, noisy, 0.0).astype(np.float32)
+        return out, t
+
+    # ------------------------------------------------------------------ truth
+    def ground_truth(self) -> dict[int, dict]:
+        """Per object id: kind, mass, where, counts. For scoring only."""
+        with self.lock:
+            return {
+                b: {"kind": o.spec.kind, "mass": o.spec.mass, "where": o.where,
+                    "in_chute": o.in_chute, "lost": o.lost, "returned": o.returned}
+                for b, o in self._objs.items()
+            }
+
+    def held_object(self) -> int | None:
+        with self.lock:
+            return None if self._grasp is None else self._grasp.body
+
+    def object_pose(self, body: int) -> tuple[tuple, tuple]:
+        """Ground-truth pose (position of the centre of mass, quaternion xyzw)."""
+        with self.lock:
+            return self._pb.getBasePositionAndOrientation(body)
+
+    def object_ids(self) -> list[int]:
+        return list(self._objs)
+
+    def object_aabb(self, body: int) -> tuple[tuple, tuple]:
+        with self.lock:
+            return self._pb.getAABB(body)
+
+    def object_spec(self, body: int) -> WasteSpec:
+        return self._objs[body].spec
+
+    def count_where(self) -> dict[str, int]:
+        with self.lock:
+            out: dict[str, int] = {}
+            for o in self._objs.values():
+                out[o.where] = out.get(o.where, 0) + 1
+            return out
+
+    def close(self) -> None:
+        with self.lock:
+            if self._pb is not None:
+                self._pb.disconnect()
+                self._pb = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -51,7 +51,7 @@ def test_box_visible_heights_and_shadow(noisy):
     if noisy:                                 # noisy box-top points spill into the first cells
         deep[: 115 + 3] = False
     assert np.all(unknown[deep])
-    assert np.all(hm >= truth - noise)        # nowhere, shadow included, below truth
+    assert np.all(hm >= lo)                   # nowhere, shadow included, below truth
     assert np.all(hm[shadow] >= mp[shadow] - (0.01 if noisy else 0.002))
 
 

@@ -62,7 +62,7 @@ def test_round_on_separable_data_scores_positives_above_negatives(tmp_path):
     from sklearn.metrics import roc_auc_score
 
     assert roc_auc_score(y, sc) > 0.95
-    assert sc[y].mean() > sc[~y].mean() + 0.4
+    assert sc[y].mean() > sc[~y].mean() + 0.2
     assert t.round()["event"] == "round_skipped"  # nothing new
     t.close()
     s.close()

@@ -108,6 +108,35 @@ def _fit(model, x, y) -> float:
     return time.perf_counter() - t0
 
 
+def plot(figures: dict, out: Path) -> None:
+    """Fit time and held-out AUC against training size, ours and the default forest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k[len("fit_s_"):] for k in figures if k.startswith("fit_s_")]
+    n = [int(k.replace("k", "000")) for k in keys]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for prefix, name, st in (("", "chosen ExtraTrees", "o-"), ("default_", "default RF", "s--")):
+        ft = [figures.get(f"{prefix}fit_s_{k}") for k in keys]
+        au = [figures.get(f"{prefix}auc_{k}") for k in keys]
+        a.plot([x for x, v in zip(n, ft) if v], [v for v in ft if v], st, label=name)
+        b.plot([x for x, v in zip(n, au) if v], [v for v in au if v], st, label=name)
+    a.axhline(10, color="r", lw=0.8, ls=":", label="10 s schedule")
+    a.set(xscale="log", yscale="log", xlabel="stored attempts", ylabel="fit time (s, 2 cores)")
+    if figures.get("oracle_auc"):
+        b.axhline(figures["oracle_auc"], color="g", lw=0.8, ls=":", label="clean-label oracle")
+    b.set(xscale="log", xlabel="stored attempts", ylabel="held-out ROC AUC")
+    a.legend(fontsize=8)
+    b.legend(fontsize=8)
+    fig.suptitle(f"retraining the stage-2 forest, {figures['features']} features", fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="1000,10000,50000")
@@ -118,7 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--db", default=None, help="recorded attempts instead of synthetic")
     ap.add_argument("--schema", type=int, default=None)
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for a test")
+    ap.add_argument("--png", type=Path, default=None, help="write the figure here")
+    ap.add_argument("--plot-json", default=None, help="only plot this run's JSON line")
     args = ap.parse_args(argv)
+    if args.plot_json:
+        plot(json.loads(args.plot_json), args.png or Path("docs/img/training_bench.png"))
+        return 0
 
     f_default, schema = _default_feature_length()
     f = args.features or f_default
@@ -181,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         da = "-" if d_auc is None else f"{d_auc:12.4f}"
         print(f"{n:>7} {fit_s:8.2f} {auc:7.4f} {oob:8.4f} {ds:>14} {da:>12}")
     figures["feature_schema_version"] = schema
+    if args.png:
+        plot(figures, args.png)
     print(json.dumps(figures))
     return 0
 

@@ -9,7 +9,11 @@ on 2 cores while its held-out ROC AUC stays within 0.01 of a default
 - extremely randomised trees (random thresholds: no sort per split),
 - bootstrap subsamples of at most ``MAX_SAMPLES`` rows per tree (the fit
   time stops growing with the data; the out-of-bag rows give the score),
-- ``max_features="sqrt"`` and a minimum leaf size that keeps trees shallow.
+- 10 % of the features tried per split (``sqrt`` misses the few informative
+  ones too often with random thresholds),
+- a minimum leaf that grows with the rows per tree up to 20: large leaves
+  average the opening sensor's label noise (and keep model files small);
+  small early data sets still get deep enough trees to learn from.
 """
 
 from __future__ import annotations
@@ -23,21 +27,26 @@ from sklearn.metrics import roc_auc_score
 #: Trees in the forest.
 N_ESTIMATORS = 100
 #: Rows drawn (with replacement) for each tree, at most.
-MAX_SAMPLES = 20_000
-#: Smallest leaf.
-MIN_SAMPLES_LEAF = 3
-#: Features tried per split.
-MAX_FEATURES = "sqrt"
+MAX_SAMPLES = 10_000
+#: Largest minimum leaf size, reached at MAX_LEAF * LEAF_PER_ROWS rows per tree.
+MAX_LEAF = 20
+#: Rows per tree for each unit of minimum leaf size.
+LEAF_PER_ROWS = 250
+#: Share of the features tried per split.
+MAX_FEATURES = 0.1
 #: Worker threads (the cell controller has 2 cores; picking gets priority by nice).
 N_JOBS = 2
 
 
 def forest_settings(n_samples: int) -> dict[str, Any]:
     """The keyword arguments ``make_forest`` passes for ``n_samples`` training rows."""
+    if n_samples < 1:
+        raise ValueError(f"forest_settings: expected n_samples >= 1, got {n_samples}")
+    rows_per_tree = min(n_samples, MAX_SAMPLES)
     return {
         "n_estimators": N_ESTIMATORS,
         "max_features": MAX_FEATURES,
-        "min_samples_leaf": MIN_SAMPLES_LEAF,
+        "min_samples_leaf": int(np.clip(rows_per_tree // LEAF_PER_ROWS, 1, MAX_LEAF)),
         "bootstrap": True,
         # a fraction (0, 1] or None = all; cap the draw at MAX_SAMPLES rows
         "max_samples": None if n_samples <= MAX_SAMPLES else MAX_SAMPLES / n_samples,

@@ -1,0 +1,364 @@
+"""Stage 1 of handle generation: closed handles, sampling, extra openings.
+
+A closed handle on a line with height curve h (the max-filtered heightmap:
+the lowest a finger centred at s can go) is a pair of contact cells s0 < s1,
+s1 >= s0 + 2, with h[s0] < h[s] > h[s1] for every s0 < s < s1: both fingers
+touch and the material rises between them. All of them are found in one
+left-to-right pass with a stack (see ``closed_handles_on_line_reference``).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+from zenpickd.gripper import GripperModel
+from zenpickd.perception.grid import Grid
+from zenpickd.perception.handles_types import Handles
+
+OFF_MAP = np.float32(1e3)        # height of cells outside the heightmap (m)
+
+
+def closed_handles_on_line_reference(h) -> np.ndarray:
+    """All closed handles (k, 2) int64 rows (s0, s1) of h (n,), sorted by (s0, s1).
+
+    The stack holds, bottom to top, the strict suffix minima of h[:s1]: the
+    cells lower than everything after them, so heights rise up the stack.
+    Those are exactly the possible s0 for a right contact s1, and the pair
+    (below, t) of neighbours on the stack has interior minimum h[t]. So at
+    s1 every stack top t with h[t] > h[s1] is popped and pairs its neighbour
+    below with s1; a top equal to h[s1] is popped without a pair (plateaus:
+    the inequalities are strict). Every cell is pushed and popped once and
+    every pop emits at most one pair: O(n) time, at most n pairs.
+    """
+    h = np.asarray(h, dtype=np.float64).ravel()
+    pairs = []
+    stack: list[int] = []
+    for s1 in range(h.size):
+        while stack and h[stack[-1]] > h[s1]:
+            stack.pop()
+            if stack:
+                pairs.append((stack[-1], s1))
+        if stack and h[stack[-1]] == h[s1]:
+            stack.pop()
+        stack.append(s1)
+    pairs.sort()
+    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+@numba.njit(cache=True)
+def _line_pairs(h, stack, out0, out1, n):
+    """Append the closed handles of h to out0/out1 from index n; returns new n."""
+    top = 0
+    for s1 in range(h.size):
+        hs = h[s1]
+        while top > 0 and h[stack[top - 1]] > hs:
+            top -= 1
+            if top > 0:
+                out0[n] = stack[top - 1]
+                out1[n] = s1
+                n += 1
+        if top > 0 and h[stack[top - 1]] == hs:
+            top -= 1
+        stack[top] = s1
+        top += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _closed_handles_nb(h):
+    n = h.size
+    stack = np.empty(max(n, 1), np.int64)
+    out0 = np.empty(max(n, 1), np.int64)
+    out1 = np.empty(max(n, 1), np.int64)
+    k = _line_pairs(h, stack, out0, out1, 0)
+    order = np.argsort(out0[:k] * (n + 1) + out1[:k])
+    res = np.empty((k, 2), np.int64)
+    for i in range(k):
+        res[i, 0] = out0[order[i]]
+        res[i, 1] = out1[order[i]]
+    return res
+
+
+def closed_handles_on_line(h) -> np.ndarray:
+    """All closed handles (k, 2) int64 rows (s0, s1) of h (n,), sorted (numba)."""
+    a = np.ascontiguousarray(np.asarray(h, dtype=np.float64).ravel())
+    return _closed_handles_nb(a)
+
+
+@numba.njit(cache=True)
+def _max_across(src, dst, work, R, S, W):
+    """dst[r, s] = max(src[r - W//2 .. r + W//2, s]) (row-major R x S), OFF_MAP
+    where the window leaves the image. Windows double (1, 2, 4, ...) so a
+    width-W max costs ~log2(W) + 1 comparisons per cell; ``work`` is scratch."""
+    k = W // 2
+    n = R * S
+    for q in range(n):
+        work[q] = src[q]
+    width = 1
+    while 2 * width <= W:
+        for r in range(R - width):
+            for s in range(S):
+                a = work[r * S + s]
+                b = work[(r + width) * S + s]
+                work[r * S + s] = a if a > b else b
+        width *= 2
+    # work[r] = max(src[r .. r + width - 1]); two such windows cover W
+    for r in range(R):
+        if r - k < 0 or r + k > R - 1:
+            for s in range(S):
+                dst[r * S + s] = OFF_MAP
+            continue
+        r1 = r - k
+        r2 = r + k - width + 1
+        for s in range(S):
+            a = work[r1 * S + s]
+            b = work[r2 * S + s]
+            dst[r * S + s] = a if a > b else b
+
+
+@numba.njit(cache=True)
+def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span,
+              o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
+    """Every closed handle over every row of every rotated heightmap."""
+    n_ang = n_rows.size
+    big = 0
+    for a in range(n_ang):
+        big = max(big, n_rows[a] * n_cols[a])
+    img = np.empty(big, np.float32)
+    tmp = np.empty(big, np.float32)
+    tmp2 = np.empty(big, np.float32)
+    wmax = 0
+    for a in range(n_ang):
+        wmax = max(wmax, n_cols[a])
+    line = np.empty(wmax, np.float32)
+    stack = np.empty(wmax, np.int64)
+    p0 = np.empty(wmax, np.int64)
+    p1 = np.empty(wmax, np.int64)
+    offc = np.empty(wmax + 1, np.int64)
+    kt = T // 2
+    n = 0
+    for a in range(n_ang):
+        R = n_rows[a]
+        S = n_cols[a]
+        base = offsets[a]
+        for k in range(R * S):
+            img[k] = hm_flat[idx[base + k]]
+        # max over the finger width (across the line: along rows)
+        _max_across(img, tmp, tmp2, R, S, Wc)
+        for r in range(R):
+            # max over the finger thickness (along the line)
+            for s in range(S):
+                if s - kt < 0 or s + kt > S - 1:
+                    line[s] = OFF_MAP
+                    continue
+                m = tmp[r * S + s - kt]
+                for ss in range(s - kt + 1, s + kt + 1):
+                    v = tmp[r * S + ss]
+                    if v > m:
+                        m = v
+                line[s] = m
+            offc[0] = 0
+            for s in range(S):
+                offc[s + 1] = offc[s] + (1 if line[s] >= OFF_MAP else 0)
+            k = _line_pairs(line[:S], stack, p0, p1, 0)
+            for q in range(k):
+                s0 = p0[q]
+                s1 = p1[q]
+                if s1 - s0 > max_span:
+                    continue
+                if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
+                    continue
+                o_ang[n] = a
+                o_row[n] = r
+                o_s0[n] = s0
+                o_s1[n] = s1
+                o_h0[n] = line[s0]
+                o_h1[n] = line[s1]
+                o_w[n] = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
+                n += 1
+    return n
+
+
+class HandleFinder:
+    """Closed-handle search over ``n_angles`` closing directions in [0, pi).
+
+    For angle a the heightmap is resampled (nearest cell) on a grid rotated so
+    that the closing direction (cos a, sin a) runs along rows; the rotated
+    grid covers the working area, cells outside it are OFF_MAP (no finger can
+    go there, no handle may use them). The resampling tables are built once.
+    """
+
+    def __init__(self, grid: Grid, gripper: GripperModel, n_angles: int = 16) -> None:
+        if n_angles < 1:
+            raise ValueError(f"n_angles must be >= 1, got {n_angles}")
+        if abs(gripper.cell - grid.cell) > 1e-12:
+            raise ValueError(f"gripper model cell {gripper.cell} m != grid cell {grid.cell} m")
+        self.grid, self.gripper, self.n_angles = grid, gripper, n_angles
+        self.angles = np.arange(n_angles) * (math.pi / n_angles)
+        x_lo, x_hi, y_lo, y_hi = grid.extent
+        self.centre = (0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi))
+        tables, rows, cols = [], [], []
+        for a in self.angles:
+            c, s = math.cos(a), math.sin(a)
+            S = math.ceil(grid.nx * abs(c) + grid.ny * abs(s) - 1e-9)
+            R = math.ceil(grid.nx * abs(s) + grid.ny * abs(c) - 1e-9)
+            x, y = self.rotated_to_gantry(a, *np.meshgrid(np.arange(R), np.arange(S),
+                                                          indexing="ij"), R, S)
+            i, j = grid.to_cell(x, y)
+            i, j = np.rint(i).astype(np.int64), np.rint(j).astype(np.int64)
+            inside = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
+            tables.append(np.where(inside, i * grid.nx + j, grid.ny * grid.nx).ravel())
+            rows.append(R)
+            cols.append(S)
+        self._idx = np.concatenate(tables).astype(np.int64)
+        self._rows = np.asarray(rows, np.int64)
+        self._cols = np.asarray(cols, np.int64)
+        self._offsets = np.concatenate([[0], np.cumsum(self._rows * self._cols)[:-1]])
+        self._cap = int(np.sum(self._rows * self._cols))
+
+    def rotated_to_gantry(self, angle: float, r, s, R: int, S: int):
+        """Gantry (x, y) of rotated (row r, col s) in a rotated grid of R x S cells."""
+        c, sn = math.cos(angle), math.sin(angle)
+        cell = self.grid.cell
+        ds = (np.asarray(s, dtype=np.float64) - 0.5 * (S - 1)) * cell
+        dr = (np.asarray(r, dtype=np.float64) - 0.5 * (R - 1)) * cell
+        return self.centre[0] + ds * c - dr * sn, self.centre[1] + ds * sn + dr * c
+
+    def __call__(self, hm, unknown=None) -> Handles:
+        g = self.grid
+        hm = np.asarray(hm)
+        if hm.shape != g.shape:
+            raise ValueError(f"heightmap must have shape {g.shape}, got {hm.shape}")
+        flat = np.empty(g.ny * g.nx + 1, np.float32)
+        flat[:-1] = np.nan_to_num(hm.astype(np.float32, copy=False).ravel(), nan=OFF_MAP)
+        flat[-1] = OFF_MAP
+        cap = self._cap
+        o_ang = np.empty(cap, np.int64)
+        o_row = np.empty(cap, np.int64)
+        o_s0 = np.empty(cap, np.int64)
+        o_s1 = np.empty(cap, np.int64)
+        o_h0 = np.empty(cap, np.float32)
+        o_h1 = np.empty(cap, np.float32)
+        o_w = np.empty(cap, np.float32)
+        gm = self.gripper
+        n = _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
+                      gm.thickness_cells, gm.width_cells, gm.max_span(),
+                      o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
+        ang = o_ang[:n]
+        R, S = self._rows[ang], self._cols[ang]
+        theta = self.angles[ang]
+        c, sn = np.cos(theta), np.sin(theta)
+        ds = (0.5 * (o_s0[:n] + o_s1[:n]) - 0.5 * (S - 1)) * g.cell
+        dr = (o_row[:n] - 0.5 * (R - 1)) * g.cell
+        out = Handles(
+            x=self.centre[0] + ds * c - dr * sn,
+            y=self.centre[1] + ds * sn + dr * c,
+            z=np.maximum(o_h0[:n], o_h1[:n]),
+            angle=theta,
+            opening=gm.opening_of_span(o_s1[:n] - o_s0[:n]),
+            extra=np.zeros(n),
+            weight=o_w[:n],
+        )
+        if unknown is not None:
+            unknown = np.asarray(unknown, dtype=bool)
+            if unknown.shape != g.shape:
+                raise ValueError(f"unknown must have shape {g.shape}, got {unknown.shape}")
+            i, j = g.to_cell(out.x, out.y)
+            i = np.clip(np.rint(i).astype(np.int64), 0, g.ny - 1)
+            j = np.clip(np.rint(j).astype(np.int64), 0, g.nx - 1)
+            out = out.take(~unknown[i, j])
+        return out
+
+
+@lru_cache(maxsize=8)
+def _finder(grid: Grid, gripper: GripperModel, n_angles: int) -> HandleFinder:
+    return HandleFinder(grid, gripper, n_angles)
+
+
+def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
+                 unknown=None) -> Handles:
+    """All closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
+
+    Per handle: x, y = midpoint of the contacts (gantry m); z = max(h[s0],
+    h[s1]); angle = closing direction from +x in [0, pi); opening = gap
+    between the fingers' inner faces, (s1 - s0 - thickness_cells) * cell, at
+    most max_opening; extra = 0; weight = [h(s0+1) - h(s0)] + [h(s1-1) - h(s1)]
+    (m, > 0). With ``unknown`` (ny, nx) bool, handles centred on an unknown
+    cell (the grasped material was never seen) are dropped. The finder's
+    resampling tables are cached per (grid, gripper, n_angles).
+    """
+    return _finder(grid, gripper, n_angles)(hm, unknown)
+
+
+def sample_handles(handles: Handles, n: int = 200,
+                   rng: np.random.Generator | None = None) -> Handles:
+    """``n`` distinct handles drawn without replacement, probability by weight.
+
+    Successive draws with probability proportional to weight among those
+    not yet drawn (Efraimidis-Spirakis keys log(U)/w, O(N)). With fewer than
+    ``n`` handles of positive weight, all of them are returned.
+    """
+    if rng is None:
+        raise ValueError("sample_handles needs a seeded numpy Generator (rng=...)")
+    w = np.asarray(handles.weight, dtype=np.float64)
+    pos = np.flatnonzero(w > 0)
+    if pos.size <= n:
+        return handles.take(pos)
+    keys = np.log(rng.random(pos.size)) / w[pos]
+    pick = pos[np.argpartition(keys, pos.size - n)[pos.size - n:]]
+    return handles.take(np.sort(pick))
+
+
+def line_profiles(handles: Handles, hm, grid: Grid, gripper: GripperModel, margin: int):
+    """Max-filtered height curves along each handle's closing line.
+
+    Returns (profiles (N, K) float64 m, s0 (N,) int, s1 (N,) int): cell k of a
+    profile lies (k - s0 - span/2) cells from the handle centre along its
+    closing direction; s0, s1 are its contact cells; ``margin`` cells of line
+    extend beyond each contact. Cells off the heightmap are OFF_MAP.
+    """
+    T, Wc = gripper.thickness_cells, gripper.width_cells
+    span = gripper.span_of_opening(handles.opening)
+    n = len(handles)
+    K = int(span.max(initial=0)) + 2 * margin + 1
+    kt = T // 2
+    along = np.arange(-kt, K + kt)                       # raw cells incl. footprint reach
+    across = np.arange(Wc) - Wc // 2
+    c, s = np.cos(handles.angle), np.sin(handles.angle)
+    off = (along[None, :] - margin - 0.5 * span[:, None]) * grid.cell      # (N, A)
+    acr = across * grid.cell
+    c, s = c[:, None, None], s[:, None, None]
+    off, acr = off[:, None, :], acr[None, :, None]
+    x = handles.x[:, None, None] + off * c - acr * s
+    y = handles.y[:, None, None] + off * s + acr * c
+    i, j = grid.to_cell(x, y)
+    raw = ndimage.map_coordinates(np.asarray(hm, dtype=np.float64), [i.ravel(), j.ravel()],
+                                  order=0, mode="constant", cval=float(OFF_MAP))
+    raw = raw.reshape(n, Wc, along.size).max(axis=1)
+    prof = ndimage.maximum_filter1d(raw, size=T, axis=1, mode="nearest")[:, kt:kt + K]
+    # positions whose footprint reaches off the raw window are not used by any e
+    return prof, np.full(n, margin, np.int64), margin + span
+
+
+def expand_extra_openings(handles: Handles, hm, grid: Grid, gripper: GripperModel,
+                          *, tol: float = 0.0) -> Handles:
+    """Each handle repeated once per extra opening it allows (extra set to it).
+
+    Uses GripperModel.allowed_extra_openings on the handle's max-filtered line
+    profile; e = 0 is kept whenever the opening fits max_opening.
+    """
+    if len(handles) == 0:
+        return handles
+    margin = math.ceil(max(gripper.extra_openings) / (2 * grid.cell)) + 1
+    prof, s0, s1 = line_profiles(handles, hm, grid, gripper, margin)
+    ok = gripper.allowed_extra_mask(prof, s0, s1, handles.z, tol=tol)     # (N, E)
+    idx, q = np.nonzero(ok)
+    extra = np.asarray(gripper.extra_openings)[q]
+    out = handles.take(np.asarray(idx, dtype=np.int64))
+    out.extra = np.asarray(extra, dtype=np.float64)
+    return out

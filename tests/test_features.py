@@ -53,7 +53,7 @@ def oracle_slices(hm, h: Handles, cfg: FeatureConfig) -> np.ndarray:
     for n in range(len(h)):
         u = np.array([np.cos(h.angle[n]), np.sin(h.angle[n])])
         v = np.array([-u[1], u[0]])
-        o = np.rint((h.opening[n] + h.extra[n]) / (2 * p))
+        o = np.rint((h.opening[n] + h.extra[n] + cfg.finger_thickness) / (2 * p))
         for s in range(3):
             along = (r + (s - 1) * o) * p
             x = h.x[n] + along * u[0] + k * p * v[0]
@@ -69,8 +69,9 @@ def test_step_lands_where_the_geometry_says_at_angle_zero():
     # sits on a cell centre, so the step is sharp.
     x_step = 0.80
     hm = step_in_x(x_step)
-    xc, opening = 0.75, 0.1                       # fingers 10 px either side
-    s, _ = extract_slices(hm, None, GRID, handles(xc, 0.5025, 0.0, opening))
+    xc, opening = 0.75, 0.075                     # finger centres 10 px either side
+    cfg = FeatureConfig(finger_thickness=0.025)
+    s, _ = extract_slices(hm, None, GRID, handles(xc, 0.5025, 0.0, opening), cfg)
     for k, shift in enumerate((-10, 0, 10)):
         x_rows = xc + (np.arange(80) - 39.5 + shift) * CELL
         expect = np.where(x_rows > x_step, 0.1, 0.0)
@@ -91,7 +92,8 @@ def test_step_lands_where_the_geometry_says_at_right_angle():
 
 def test_step_at_45_degrees_lies_on_the_diagonal():
     hm = step_in_x(0.75)
-    s, _ = extract_slices(hm, None, GRID, handles(0.75, 0.5, np.pi / 4, opening=0.0))
+    s, _ = extract_slices(hm, None, GRID, handles(0.75, 0.5, np.pi / 4, opening=0.0),
+                          FeatureConfig(finger_thickness=0.0))
     r = np.arange(80)[:, None] - 39.5
     k = np.arange(39)[None, :] - 19
     x_off = (r - k) * CELL / np.sqrt(2)           # x of each pixel relative to the step

@@ -2,8 +2,9 @@
 
 Geometry (see docs/perception.md for the sketch). A handle at centre c,
 angle a (closing direction u = (cos a, sin a), across it v = (-sin a, cos a)),
-contact opening w and extra opening e puts its fingers down at
-c -/+ (w + e)/2 u: the *left* finger at minus, the *right* at plus. Three
+opening w (the gap between the fingers' inner faces) and extra opening e
+puts its fingers' centres down at c -/+ (w + e + t)/2 u, t the finger
+thickness: the *left* finger at minus, the *right* at plus. Three
 slices of ``slice_rows`` x ``slice_cols`` pixels of ``pixel`` metres (80 x 39
 at 5 mm = 40 x 19.5 cm) are sampled from the heightmap, all oriented the
 same way: slice row r runs along +u, column k along +v, and pixel (r, k) of
@@ -11,7 +12,7 @@ slice s in (left, centre, right) lies at
 
     c + ((r - (R-1)/2) + (s - 1) * o) * pixel * u + (k - (K-1)/2) * pixel * v,
 
-with o = round((w + e) / (2 pixel)) the finger offset in whole pixels (the
+with o = round((w + e + t) / (2 pixel)) the finger offset in whole pixels (the
 finger positions are quantised to half a pixel, 2.5 mm, so the three slices
 of a handle and of all its extra openings are windows of one strip along u).
 Heights are bilinear in the heightmap (edge cells repeated outside the grid)
@@ -65,6 +66,8 @@ class FeatureConfig:
         be a multiple; the columns are padded up to one).
     nlevels, biort, qshift: the DTCWT.
     use_unknown: append the unknown-mask fractions (the fix for shadows).
+    finger_thickness: finger extent along the closing direction (m), for the
+        finger slices' centres (the planner sets the gripper model's).
     """
 
     slice_rows: int = 80
@@ -75,6 +78,7 @@ class FeatureConfig:
     biort: str = "near_sym_a"
     qshift: str = "qshift_a"
     use_unknown: bool = False
+    finger_thickness: float = 0.025
 
     def __post_init__(self) -> None:
         if self.slice_rows < 1 or self.slice_cols < 1:
@@ -243,7 +247,8 @@ def _check_inputs(hm, unknown, grid: Grid, handles: Handles) -> tuple[np.ndarray
 def _strips(hm, unknown, grid: Grid, handles: Handles, cfg: FeatureConfig) -> _Strips:
     hm, unk = _check_inputs(hm, unknown, grid, handles)
     n = len(handles)
-    offset = np.rint(0.5 * (handles.opening + handles.extra) / cfg.pixel).astype(np.int64)
+    gap = handles.opening + handles.extra + cfg.finger_thickness
+    offset = np.rint(0.5 * gap / cfg.pixel).astype(np.int64)
     offset = np.maximum(offset, 0)
     margin = int(offset.max()) if n else 0
     if n:

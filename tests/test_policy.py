@@ -1,0 +1,87 @@
+"""The choice of a handle, and the planner that feeds it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from zenpickd.perception.policy import REASONS, Choice, choose
+
+
+def rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def test_best_is_the_highest_score():
+    c = choose(np.array([0.2, 0.9, 0.5]), rng())
+    assert c == Choice(1, 0.9, "best")
+
+
+def test_ties_go_to_the_first():
+    assert choose(np.array([0.4, 0.7, 0.7]), rng()).index == 1
+
+
+def test_low_best_is_tried_about_p_low_of_the_time():
+    scores = np.array([0.05, 0.02])
+    r = rng(1)
+    picks = [choose(scores, r) for _ in range(4000)]
+    tried = [c for c in picks if c.index is not None]
+    assert all(c.reason == "low_score_try" and c.index == 0 for c in tried)
+    assert all(c.reason == "nothing_worth_picking" and c.score == 0.05
+               for c in picks if c.index is None)
+    share = len(tried) / len(picks)
+    assert 0.035 < share < 0.065        # 5 % +- 4.4 sigma
+
+
+def test_threshold_is_inclusive_of_low():
+    assert choose(np.array([0.1]), rng()).reason == "best"
+
+
+def test_without_a_model_a_uniform_stage1_handle():
+    r = rng(2)
+    idx = [choose(None, r, n=5).index for _ in range(5000)]
+    counts = np.bincount(idx, minlength=5)
+    assert all(choose(None, r, n=5).reason == "stage1_random" for _ in range(3))
+    assert counts.min() > 880 and counts.max() < 1120      # ~1000 each
+
+
+def test_no_handles():
+    assert choose(np.zeros(0), rng()) == Choice(None, None, "no_handles")
+    assert choose(None, rng(), n=0) == Choice(None, None, "no_handles")
+
+
+def test_same_seed_same_choice():
+    s = np.full(10, 0.01)
+    a = [choose(s, rng(7)).reason for _ in range(1)]
+    b = [choose(s, rng(7)).reason for _ in range(1)]
+    assert a == b
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=1, max_size=50), st.integers(0, 2**32 - 1))
+def test_choice_is_the_argmax_or_nothing(scores, seed):
+    s = np.array(scores)
+    c = choose(s, rng(seed))
+    assert c.reason in REASONS
+    assert c.score == s.max()
+    if c.index is not None:
+        assert s[c.index] == s.max()
+    else:
+        assert s.max() < 0.1
+
+
+@pytest.mark.parametrize(
+    "args, kw, err",
+    [
+        ((None, rng()), {}, ValueError),
+        ((np.zeros((2, 2)), rng()), {}, ValueError),
+        ((np.array([np.nan]), rng()), {}, ValueError),
+        ((np.array([0.5]), 3), {}, TypeError),
+        ((np.array([0.5, 0.2]), rng()), {"n": 3}, ValueError),
+    ],
+)
+def test_bad_inputs_are_refused(args, kw, err):
+    with pytest.raises(err):
+        choose(*args, **kw)

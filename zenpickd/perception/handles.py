@@ -337,8 +337,11 @@ def line_profiles(handles: Handles, hm, grid: Grid, gripper: GripperModel, margi
     x = handles.x[:, None, None] + off * c - acr * s
     y = handles.y[:, None, None] + off * s + acr * c
     i, j = grid.to_cell(x, y)
-    raw = ndimage.map_coordinates(np.asarray(hm, dtype=np.float64), [i.ravel(), j.ravel()],
-                                  order=0, mode="constant", cval=float(OFF_MAP))
+    i, j = np.rint(i).astype(np.int64), np.rint(j).astype(np.int64)   # as HandleFinder
+    inside = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
+    hm = np.asarray(hm, dtype=np.float64)
+    raw = np.where(inside, hm[np.clip(i, 0, grid.ny - 1), np.clip(j, 0, grid.nx - 1)],
+                   float(OFF_MAP))
     raw = raw.reshape(n, Wc, along.size).max(axis=1)
     prof = ndimage.maximum_filter1d(raw, size=T, axis=1, mode="nearest")[:, kt:kt + K]
     # positions whose footprint reaches off the raw window are not used by any e

@@ -1,0 +1,167 @@
+"""Closed handles: oracle on lines, geometry on a box, weights, sampling, extra openings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from synthetic import Box, random_pile, true_heightmap
+
+from zenpickd.gripper import GripperModel
+from zenpickd.perception.grid import Grid
+from zenpickd.perception.handles import (
+    closed_handles_on_line,
+    closed_handles_on_line_reference,
+    expand_extra_openings,
+    find_handles,
+    line_profiles,
+    sample_handles,
+)
+from zenpickd.perception.handles_types import Handles
+
+GRID = Grid()
+GRIPPER = GripperModel()
+
+
+def brute_force(h) -> np.ndarray:
+    h = list(h)
+    out = [(i, j) for i in range(len(h)) for j in range(i + 2, len(h))
+           if all(h[i] < h[s] > h[j] for s in range(i + 1, j))]
+    return np.asarray(out, dtype=np.int64).reshape(-1, 2)
+
+
+def check_line(h):
+    want = brute_force(h)
+    np.testing.assert_array_equal(closed_handles_on_line_reference(h), want)
+    np.testing.assert_array_equal(closed_handles_on_line(np.asarray(h, float)), want)
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.lists(st.integers(0, 3), min_size=0, max_size=40))
+def test_line_equals_brute_force_small_integers(h):
+    check_line(h)                     # plateaus and equal heights are common here
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-1, 1, allow_nan=False, width=32), min_size=0, max_size=60))
+def test_line_equals_brute_force_floats(h):
+    check_line(h)
+
+
+@pytest.mark.parametrize("h", [
+    [], [1.0], [1.0, 2.0], [0, 1, 0], [0, 1, 1, 0], [2, 2, 2, 2], list(range(20)),
+    list(range(20, 0, -1)), [0, 5, 0, 5, 0, 5, 0], [0, 1, 2, 3, 2, 1, 0],
+    [3, 0, 3, 0, 3], [0, 2, 1, 2, 0], [0, 1, 2, 1, 2, 1, 0], [1, 3, 3, 1],
+])
+def test_line_adversarial(h):
+    check_line(h)
+
+
+def test_nested_bumps_have_all_pairs():
+    # 0 1 2 1 0: the bump (0, 4) and the inner (1, 3)
+    np.testing.assert_array_equal(closed_handles_on_line([0, 1, 2, 1, 0]), [[0, 4], [1, 3]])
+
+
+def test_box_handles_land_on_its_sides():
+    box = Box(0.75, 0.50, lx=0.10, ly=0.20, h=0.10)      # cells x 140..159, y 80..119
+    hm = true_heightmap([box], GRID).astype(np.float32)
+    H = find_handles(hm, GRID, GRIPPER, n_angles=16)
+    a0 = np.isclose(H.angle, 0.0)
+    a90 = np.isclose(H.angle, np.pi / 2)
+    # openings are between the fingers' inner faces: exactly the box width
+    assert a0.sum() > 0 and np.allclose(H.opening[a0], 0.10)
+    assert a90.sum() > 0 and np.allclose(H.opening[a90], 0.20)
+    assert np.allclose(H.x[a0], 0.75) and np.allclose(H.y[a90], 0.50)
+    # lines whose finger (6.5 cm wide) still overlaps the box: |y - 0.5| < 0.1 + 0.0325
+    assert np.all(np.abs(H.y[a0] - 0.5) < 0.1 + 0.0325)
+    assert np.all(np.abs(H.x[a90] - 0.75) < 0.05 + 0.0325)
+    assert np.allclose(H.z, 0.0) and np.allclose(H.weight, 0.2)
+    # no handle is wider than the gripper opens
+    assert H.opening.max() <= GRIPPER.max_opening + 1e-9
+
+
+def test_too_wide_box_has_no_handle_across_it():
+    box = Box(0.75, 0.50, lx=0.40, ly=0.10, h=0.10)      # 40 cm > 30 cm max opening
+    H = find_handles(true_heightmap([box], GRID), GRID, GRIPPER)
+    assert not np.any(np.isclose(H.angle, 0.0))
+    assert np.any(np.isclose(H.angle, np.pi / 2))
+
+
+def test_weight_on_a_hand_computed_line():
+    # one row heightmap profile: belt 0, step 0.03, top 0.05, step down 0.02, belt 0.01
+    g = Grid(nx=60, ny=40)
+    hm = np.zeros(g.shape, np.float32)
+    hm[:, 20:40] = 0.05
+    hm[:, 20] = 0.03
+    hm[:, 40:] = 0.01
+    hm[:, 39] = 0.02
+    H = find_handles(hm, g, GRIPPER, n_angles=1)
+    # max filter (5 cells along): h(s0)=0 at s0=17, h(s0+1)=0.03 at 18;
+    # h(s1)=0.01 at s1=42, h(s1-1)=0.02 at 41
+    main = H.take(np.isclose(H.opening, (42 - 17 - 5) * g.cell))
+    assert len(main) > 0
+    np.testing.assert_allclose(main.weight, (0.03 - 0.0) + (0.02 - 0.01), atol=1e-6)
+    np.testing.assert_allclose(main.z, 0.01, atol=1e-6)
+
+
+def test_sampling_prefers_heavy_handles_and_is_seeded():
+    n = 1000
+    w = np.where(np.arange(n) < 10, 1.0, 1e-3)
+    hs = Handles(x=np.arange(n), y=np.zeros(n), z=np.zeros(n), angle=np.zeros(n),
+                 opening=np.full(n, 0.1), extra=np.zeros(n), weight=w)
+    s1 = sample_handles(hs, 20, np.random.default_rng(3))
+    s2 = sample_handles(hs, 20, np.random.default_rng(3))
+    np.testing.assert_array_equal(s1.x, s2.x)
+    assert len(np.unique(s1.x)) == 20                     # without replacement
+    assert np.count_nonzero(s1.x < 10) >= 8               # the 10 heavy ones dominate
+    assert len(sample_handles(hs.take(np.arange(5)), 20, np.random.default_rng(0))) == 5
+
+
+def test_extra_openings_respect_max_opening_and_neighbours():
+    box = Box(0.75, 0.50, lx=0.10, ly=0.10, h=0.10)
+    hm = true_heightmap([box], GRID)
+    H = find_handles(hm, GRID, GRIPPER, n_angles=2)
+    H = H.take(np.isclose(H.angle, 0.0) & np.isclose(H.y, 0.5, atol=0.003))
+    E = expand_extra_openings(H, hm, GRID, GRIPPER)
+    assert set(np.round(E.extra, 3)) == set(GRIPPER.extra_openings)   # free all round
+    # a 4 cm tall neighbour 2.5 cm beside the box's right side: the finger's
+    # sweep from a wide opening would come down on it
+    near = Box(0.75 + 0.05 + 0.025 + 0.02, 0.50, lx=0.04, ly=0.10, h=0.04)
+    hm2 = true_heightmap([box, near], GRID)
+    E2 = expand_extra_openings(H, hm2, GRID, GRIPPER)
+    assert 0.0 in E2.extra and 0.08 not in E2.extra
+    assert np.all(E2.opening + E2.extra <= GRIPPER.max_opening + 1e-9)
+    # a wide handle only gets the extras that still fit the max opening
+    wide = Box(0.75, 0.50, lx=0.27, ly=0.10, h=0.10)
+    hw = true_heightmap([wide], GRID)
+    Hw = find_handles(hw, GRID, GRIPPER, n_angles=2)
+    Hw = Hw.take(np.isclose(Hw.angle, 0.0) & np.isclose(Hw.opening, 0.27))
+    Ew = expand_extra_openings(Hw, hw, GRID, GRIPPER)
+    assert set(np.round(Ew.extra, 3)) == {0.0, 0.02}
+
+
+def test_vectorised_extras_match_the_per_handle_rule():
+    hm = true_heightmap(random_pile(np.random.default_rng(7), 20, GRID), GRID)
+    H = sample_handles(find_handles(hm, GRID, GRIPPER), 100, np.random.default_rng(1))
+    prof, s0, s1 = line_profiles(H, hm, GRID, GRIPPER, margin=9)
+    mask = GRIPPER.allowed_extra_mask(prof, s0, s1, H.z)
+    for k in range(len(H)):
+        e = GRIPPER.allowed_extra_openings(prof[k], int(s0[k]), int(s1[k]), float(H.z[k]))
+        np.testing.assert_allclose(np.asarray(GRIPPER.extra_openings)[mask[k]], e)
+    # every handle's profile puts its contacts where find_handles saw them
+    np.testing.assert_allclose(np.maximum(prof[np.arange(len(H)), s0],
+                                          prof[np.arange(len(H)), s1]), H.z, atol=1e-6)
+
+
+def test_pile_handles_are_inside_and_sane():
+    hm = true_heightmap(random_pile(np.random.default_rng(8), 25, GRID), GRID)
+    H = find_handles(hm, GRID, GRIPPER)
+    assert len(H) > 1000
+    x_lo, x_hi, y_lo, y_hi = GRID.extent
+    assert np.all((H.x > x_lo) & (H.x < x_hi) & (H.y > y_lo) & (H.y < y_hi))
+    assert np.all(H.weight > 0) and np.all((H.angle >= 0) & (H.angle < np.pi))
+    unknown = np.zeros(GRID.shape, bool)
+    unknown[:, :150] = True
+    Hk = find_handles(hm, GRID, GRIPPER, unknown=unknown)
+    assert 0 < len(Hk) < len(H) and np.all(Hk.x > 0.745)

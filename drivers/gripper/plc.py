@@ -1,0 +1,56 @@
+"""Gripper hanging on the cell PLC: opening command and sensor as registers.
+
+Uses the PLC driver's registers (``gripper_cmd`` / ``gripper_sensor``, see
+docs/protocols/plc.md): ``set_opening`` writes the command, then polls the
+sensor every ``poll`` s until it settles (reached, or blocked by an object:
+``drivers.gripper.settle``). PLC link errors come through as the PLC's
+typed errors, renamed to this gripper.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from drivers.errors import DeviceError, DeviceTimeout
+from drivers.gripper.base import Gripper
+from drivers.gripper.settle import Settle
+from drivers.health import Health
+from drivers.plc.modbus import ModbusPlc
+
+
+class PlcGripper(Gripper):
+    def __init__(self, plc: ModbusPlc, max_opening: float = 0.30, poll: float = 0.02,
+                 name: str = "gripper") -> None:
+        self.plc, self.max_opening, self.poll, self.name = plc, max_opening, poll, name
+
+    async def connect(self) -> None:
+        await self._guard(self.plc.connect())
+
+    async def _guard(self, aw):
+        try:
+            return await aw
+        except DeviceError as e:
+            raise type(e)(self.name, f"via {e.device}: {e.message}") from e
+
+    async def set_opening(self, opening: float, timeout: float = 2.0) -> float:
+        if not 0.0 <= opening <= self.max_opening:
+            raise ValueError(f"opening must be in [0, {self.max_opening}] m, got {opening}")
+        loop = asyncio.get_running_loop()
+        await self._guard(self.plc.set_gripper(opening))
+        s = Settle(opening, loop.time())
+        deadline = loop.time() + timeout
+        while True:
+            sensed = await self.opening()
+            s.add(loop.time(), sensed)
+            if s.done:
+                return sensed
+            if loop.time() > deadline:
+                raise DeviceTimeout(self.name, f"opening {opening:.4f} m not settled within "
+                                               f"{timeout} s (sensor {sensed:.4f} m)")
+            await asyncio.sleep(self.poll)
+
+    async def opening(self) -> float:
+        return await self._guard(self.plc.gripper_opening())
+
+    def health(self) -> Health:
+        return self.plc.health()

@@ -1,0 +1,126 @@
+"""Grippers: on a CANopen CiA 401 I/O node and on PLC registers, against emulators."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import itertools
+import threading
+
+import pytest
+
+from drivers.emulators.cia401 import Cia401Gripper
+from drivers.emulators.modbus_plc import ModbusPlcEmulator
+from drivers.emulators.standin import KinematicCell
+from drivers.errors import DeviceLost
+from drivers.gripper.canopen401 import Canopen401Gripper
+from drivers.gripper.plc import PlcGripper
+from drivers.gripper.settle import Settle
+from drivers.health import HealthState
+from drivers.link import Backoff
+from drivers.plc.modbus import ModbusPlc
+
+pytestmark = pytest.mark.timeout(60)
+_channels = itertools.count()
+
+
+def aio(fn):
+    """Run an async test body on a fresh event loop."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        return asyncio.run(fn(*args, **kwargs))
+    return wrapper
+
+
+@pytest.fixture
+def cell():
+    world = KinematicCell(gripper_speed=0.8)
+    stop = threading.Event()
+    t = threading.Thread(target=world.run_realtime, args=(stop,), daemon=True)
+    t.start()
+    try:
+        yield world
+    finally:
+        stop.set()
+        t.join(2)
+
+
+def test_settle_reached_blocked_and_still_moving():
+    s = Settle(0.10, t0=0.0)
+    s.add(0.01, 0.02)
+    assert not s.done
+    s.add(0.02, 0.0995)
+    assert s.done                                     # within tolerance of the command
+    b = Settle(0.0, t0=0.0)
+    for k in range(20):                               # closes, then stops on an object
+        b.add(0.01 * k, max(0.05, 0.1 - 0.01 * k))
+    assert b.done
+    m = Settle(0.0, t0=0.0)
+    for k in range(12):
+        m.add(0.01 * k, 0.3 - 0.02 * k)               # still closing: not settled
+    assert not m.done
+
+
+@pytest.fixture
+def io_node(cell):
+    ch = f"zp-grip-{next(_channels)}-{id(object())}"
+    emu = Cia401Gripper(cell, channel=ch)
+    emu.start()
+    try:
+        yield emu, ch
+    finally:
+        emu.stop()
+
+
+@aio
+async def test_canopen401_opens_closes_and_is_blocked_by_an_object(io_node, cell):
+    _emu, ch = io_node
+    g = Canopen401Gripper(interface="virtual", channel=ch, sdo_timeout=0.2)
+    await g.connect()
+    assert g.health().ok
+    assert await g.set_opening(0.12) == pytest.approx(0.12, abs=1e-3)
+    with cell.lock:
+        cell.object_width = 0.05                      # an object between the fingers
+    assert await g.set_opening(0.0) == pytest.approx(0.05, abs=1e-3)
+    with cell.lock:
+        cell.object_width = 0.0                       # it slipped out
+    await asyncio.sleep(0.2)
+    assert await g.opening() < 0.005
+    with pytest.raises(ValueError, match=r"opening must be in \[0, 0.3\] m"):
+        await g.set_opening(0.5)
+    await g.close()
+
+
+@aio
+async def test_canopen401_silent_node_is_lost(io_node):
+    emu, ch = io_node
+    g = Canopen401Gripper(interface="virtual", channel=ch, sdo_timeout=0.2)
+    await g.connect()
+    emu.silence()
+    for _ in range(100):
+        if g.health().state is HealthState.FAULT:
+            break
+        await asyncio.sleep(0.01)
+    with pytest.raises(DeviceLost, match=r"^gripper: no heartbeat for \d+ ms \(limit 150 ms\)"):
+        await g.set_opening(0.1)
+    await g.close()
+
+
+@aio
+async def test_plc_gripper_follows_and_is_blocked(cell):
+    emu = ModbusPlcEmulator(cell)
+    emu.start()
+    plc = ModbusPlc("127.0.0.1", emu.port, backoff=Backoff(first=0.02, cap=0.1))
+    g = PlcGripper(plc)
+    try:
+        await g.connect()
+        assert await g.set_opening(0.2) == pytest.approx(0.2, abs=1e-3)
+        with cell.lock:
+            cell.object_width = 0.08
+        assert await g.set_opening(0.0) == pytest.approx(0.08, abs=1e-3)
+        emu.stop()
+        with pytest.raises(DeviceLost, match=r"^gripper: via plc:"):
+            await g.opening()
+    finally:
+        await plc.close()
+        emu.stop()

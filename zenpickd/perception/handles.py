@@ -122,7 +122,7 @@ def _max_across(src, dst, work, R, S, W):
 
 
 @numba.njit(cache=True)
-def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span,
+def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight,
               o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
     """Every closed handle over every row of every rotated heightmap."""
     n_ang = n_rows.size
@@ -173,13 +173,16 @@ def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span,
                     continue
                 if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
                     continue
+                wgt = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
+                if wgt < min_weight:
+                    continue
                 o_ang[n] = a
                 o_row[n] = r
                 o_s0[n] = s0
                 o_s1[n] = s1
                 o_h0[n] = line[s0]
                 o_h1[n] = line[s1]
-                o_w[n] = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
+                o_w[n] = wgt
                 n += 1
     return n
 
@@ -229,7 +232,8 @@ class HandleFinder:
         dr = (np.asarray(r, dtype=np.float64) - 0.5 * (R - 1)) * cell
         return self.centre[0] + ds * c - dr * sn, self.centre[1] + ds * sn + dr * c
 
-    def __call__(self, hm, unknown=None) -> Handles:
+    def __call__(self, hm, unknown=None, *, min_weight: float = 0.0) -> Handles:
+        """Closed handles of hm (ny, nx) m; see ``find_handles``."""
         g = self.grid
         hm = np.asarray(hm)
         if hm.shape != g.shape:
@@ -247,7 +251,7 @@ class HandleFinder:
         o_w = np.empty(cap, np.float32)
         gm = self.gripper
         n = _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
-                      gm.thickness_cells, gm.width_cells, gm.max_span(),
+                      gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
                       o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
         ang = o_ang[:n]
         R, S = self._rows[ang], self._cols[ang]
@@ -281,7 +285,7 @@ def _finder(grid: Grid, gripper: GripperModel, n_angles: int) -> HandleFinder:
 
 
 def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
-                 unknown=None) -> Handles:
+                 unknown=None, min_weight: float = 0.0) -> Handles:
     """All closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
 
     Per handle: x, y = midpoint of the contacts (gantry m); z = max(h[s0],
@@ -289,10 +293,13 @@ def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
     between the fingers' inner faces, (s1 - s0 - thickness_cells) * cell, at
     most max_opening; extra = 0; weight = [h(s0+1) - h(s0)] + [h(s1-1) - h(s1)]
     (m, > 0). With ``unknown`` (ny, nx) bool, handles centred on an unknown
-    cell (the grasped material was never seen) are dropped. The finder's
+    cell (the grasped material was never seen) are dropped. Handles lighter
+    than ``min_weight`` (m) are dropped inside the search: on a noisy
+    heightmap most closed handles are sensor-noise bumps of ~mm weight, and a
+    few mm here cuts their number (and the time) several-fold. The finder's
     resampling tables are cached per (grid, gripper, n_angles).
     """
-    return _finder(grid, gripper, n_angles)(hm, unknown)
+    return _finder(grid, gripper, n_angles)(hm, unknown, min_weight=min_weight)
 
 
 def sample_handles(handles: Handles, n: int = 200,

@@ -23,6 +23,7 @@ and comes back on the same port).
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
 
@@ -32,6 +33,8 @@ from pymodbus.server import ModbusTcpServer
 
 from drivers.emulators.backends import CellBackend
 from drivers.plc import registers as R
+
+log = logging.getLogger("drivers.emulators.modbus_plc")
 
 
 class _PlcContext(ModbusBaseSlaveContext):
@@ -108,7 +111,12 @@ class ModbusPlcEmulator:
     def _apply(self) -> None:
         speed = self.hr[R.BELT_SPEED_SP.address] * R.BELT_SPEED_SP.scale
         with self.world.lock:
-            self.world.set_belt_speed(speed if self.run_latched else 0.0)
+            try:
+                self.world.set_belt_speed(speed if self.run_latched else 0.0)
+            except ValueError as e:      # beyond the belt's drive: the PLC keeps it halted
+                log.warning("belt speed set-point refused: %s", e)
+                self.run_latched = False
+                self.world.set_belt_speed(0.0)
 
     def _scan(self) -> None:
         """One PLC scan: e-stop and dead-man rules."""

@@ -1,8 +1,11 @@
 """When has a commanded gripper opening settled? Shared by the gripper drivers.
 
-The fingers either reach the command (within ``tol`` m) or stop on an
-object: the sensed opening then stays within ``eps`` m for ``window`` s.
-Readings are (t [s], opening [m]) pairs fed as they arrive.
+The fingers either reach the command (last reading within ``tol`` m) or
+stop on an object: over the last ``window`` s the mean of the older half of
+the readings and the mean of the newer half differ by at most ``eps`` m
+(means, so sensor noise of ~0.5 mm does not look like motion). Readings are
+(t [s], opening [m]) pairs fed as they arrive; at least ``window`` s must
+have passed since the command (``t0``).
 """
 
 from __future__ import annotations
@@ -11,8 +14,8 @@ from collections import deque
 
 
 class Settle:
-    def __init__(self, command: float, t0: float, tol: float = 1e-3, eps: float = 3e-4,
-                 window: float = 0.08) -> None:
+    def __init__(self, command: float, t0: float, tol: float = 1e-3, eps: float = 1e-3,
+                 window: float = 0.1) -> None:
         self.command, self.t0, self.tol, self.eps, self.window = command, t0, tol, eps, window
         self.readings: deque[tuple[float, float]] = deque()
 
@@ -28,8 +31,10 @@ class Settle:
         t, last = self.readings[-1]
         if abs(last - self.command) <= self.tol:
             return True
-        first_t = self.readings[0][0]
-        if t - self.t0 < self.window or t - first_t < self.window:
+        if t - self.t0 < self.window or t - self.readings[0][0] < 0.9 * self.window:
             return False
         vals = [v for _, v in self.readings]
-        return max(vals) - min(vals) <= self.eps
+        if len(vals) < 4:
+            return False
+        h = len(vals) // 2
+        return abs(sum(vals[:h]) / h - sum(vals[h:]) / (len(vals) - h)) <= self.eps

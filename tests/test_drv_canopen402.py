@@ -223,3 +223,14 @@ async def test_no_drives_on_the_bus_is_lost(channel):
     with pytest.raises(DeviceLost, match=r"^gantry\.x: SDO read 0x1000"):
         await g.connect(timeout=0.5)
     await g.close()
+
+
+def test_axes_from_config_tables_and_their_validation():
+    from drivers.gantry.canopen402 import CanopenGantry
+    axes = {ax: {"node_id": k + 1, "scale": 1e-5} for k, ax in enumerate(("x", "y", "z", "yaw"))}
+    g = CanopenGantry(axes=axes, interface="virtual", channel="unused")
+    assert g.axes["yaw"].cfg.node_id == 4 and g.axes["z"].device == "gantry.z"
+    with pytest.raises(ValueError, match=r"node_id must be 1\.\.127, got 200"):
+        CanopenGantry(axes=axes | {"x": {"node_id": 200, "scale": 1e-5}})
+    with pytest.raises(ValueError, match=r"axes must be exactly"):
+        CanopenGantry(axes={"x": {"node_id": 1, "scale": 1e-5}})

@@ -89,7 +89,9 @@ class _Axis:
 
 
 class Canopen402Gantry(Gantry):
-    """Four drives on one CAN bus; bus settings follow python-can's names."""
+    """Four drives on one CAN bus; bus settings follow python-can's names
+    (``interface``, ``channel``, ``bitrate``, more in ``bus_options``).
+    ``axes``: axis -> AxisConfig or {"node_id": .., "scale": ..}."""
 
     def __init__(self, axes: dict[str, AxisConfig] | None = None, interface: str = "socketcan",
                  channel: str = "can0", bitrate: int | None = 500_000,
@@ -97,15 +99,17 @@ class Canopen402Gantry(Gantry):
                  sdo_timeout: float = 0.3, sdo_retries: int = 2, lost_max: float = 0.15,
                  host_heartbeat: float = 0.05, deadman: float = 0.2,
                  home_order: tuple[tuple[str, ...], ...] = (("z",), ("x", "y", "yaw")),
-                 name: str = "gantry", eds: str | None = None, **bus_kwargs) -> None:
-        axes = dict(axes or DEFAULT_AXES)
+                 name: str = "gantry", eds: str | None = None,
+                 bus_options: dict | None = None) -> None:
+        axes = {ax: cfg if isinstance(cfg, AxisConfig) else AxisConfig(**cfg)
+                for ax, cfg in (axes or DEFAULT_AXES).items()}
         if set(axes) != set(AXES):
             raise ValueError(f"axes must be exactly {AXES}, got {tuple(axes)}")
         self.name = name
         self.axes = {ax: _Axis(ax, cfg) for ax, cfg in axes.items()}
         for a in self.axes.values():
             a.device = f"{name}.{a.name}"
-        self.bus = {"interface": interface, "channel": channel, **bus_kwargs}
+        self.bus = {"interface": interface, "channel": channel, **(bus_options or {})}
         if bitrate is not None and interface != "virtual":
             self.bus["bitrate"] = bitrate
         self.limits = limits or MotionLimits()
@@ -475,6 +479,7 @@ class Canopen402Gantry(Gantry):
         self._state, self._detail = HealthState.OFFLINE, "closed"
 
 
+CanopenGantry = Canopen402Gantry   # the name the daemon's wiring uses
 canopen_bootup = 0x00
 cia402_nmt_op = 0x05
 _HOMED = cia402.SW_HOMING_ATTAINED | cia402.SW_TARGET_REACHED

@@ -37,12 +37,12 @@ class Canopen401Gripper(Gripper):
     def __init__(self, node_id: int = 5, interface: str = "socketcan", channel: str = "can0",
                  bitrate: int | None = 500_000, scale: float = 1e-5, max_opening: float = 0.30,
                  sdo_timeout: float = 0.3, lost_max: float = 0.15, name: str = "gripper",
-                 **bus_kwargs) -> None:
+                 bus_options: dict | None = None) -> None:
         if not max_opening / scale <= 32767:
             raise ValueError(f"max_opening {max_opening} m needs more than int16 counts of "
                              f"{scale} m")
         self.name, self.node_id, self.scale, self.max_opening = name, node_id, scale, max_opening
-        self.bus = {"interface": interface, "channel": channel, **bus_kwargs}
+        self.bus = {"interface": interface, "channel": channel, **(bus_options or {})}
         if bitrate is not None and interface != "virtual":
             self.bus["bitrate"] = bitrate
         self.sdo_timeout, self.lost_max = sdo_timeout, lost_max
@@ -187,3 +187,6 @@ class Canopen401Gripper(Gripper):
             await asyncio.get_running_loop().run_in_executor(self._exec, net.disconnect)
         self._exec.shutdown(wait=False)
         self._state, self._detail = HealthState.OFFLINE, "closed"
+
+
+CanopenGripper = Canopen401Gripper   # the name the daemon's wiring uses

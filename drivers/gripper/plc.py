@@ -19,8 +19,17 @@ from drivers.plc.modbus import ModbusPlc
 
 
 class PlcGripper(Gripper):
-    def __init__(self, plc: ModbusPlc, max_opening: float = 0.30, poll: float = 0.02,
-                 name: str = "gripper") -> None:
+    """On ``plc`` (a ModbusPlc, shared), or on its own Modbus connection to
+    ``host:port`` (a second client of the PLC; what config builds)."""
+
+    def __init__(self, plc: ModbusPlc | None = None, host: str | None = None, port: int = 502,
+                 unit: int = 1, timeout: float = 0.15, max_opening: float = 0.30,
+                 poll: float = 0.02, name: str = "gripper") -> None:
+        self._own = plc is None
+        if plc is None:
+            if host is None:
+                raise ValueError("PlcGripper needs plc= or host=")
+            plc = ModbusPlc(host, port, unit=unit, timeout=timeout, name=f"{name}.plc")
         self.plc, self.max_opening, self.poll, self.name = plc, max_opening, poll, name
 
     async def connect(self) -> None:
@@ -54,3 +63,7 @@ class PlcGripper(Gripper):
 
     def health(self) -> Health:
         return self.plc.health()
+
+    async def close(self) -> None:
+        if self._own:          # a shared PLC link is closed by its owner
+            await self.plc.close()

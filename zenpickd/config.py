@@ -81,9 +81,9 @@ class GantryConfig(DeviceConfig):
     a_yaw: float = Field(default=30.0, gt=0.0)
     safe_z: float = Field(default=0.45, gt=0.0)
     """Travel height above the belt, metres."""
-    chute: tuple[float, float, float] = (0.75, -0.25, 0.5)
+    chute: tuple[float, float, float] = (0.75, 1.3, 0.45)
     """Gantry (x, y, z) above the chute where objects are released."""
-    park: tuple[float, float, float] = (0.75, 0.5, 0.5)
+    park: tuple[float, float, float] = (0.75, 1.3, 0.6)
     home_timeout: float = Field(default=60.0, gt=0.0)
 
 

@@ -57,7 +57,7 @@ class PickSettings:
     safe_z: float = 0.45
     approach_clearance: float = 0.10
     lift_height: float = 0.40
-    chute: tuple[float, float, float] = (0.75, -0.25, 0.5)
+    chute: tuple[float, float, float] = (0.75, 1.3, 0.45)
     slip_opening: float = 0.012
     phase_timeout: float = 10.0
     z_min: float = -0.02
@@ -112,6 +112,7 @@ def gripper_yaw(angle: float, current: float) -> float:
     """The yaw that realises closing direction ``angle``: the gripper is
     symmetric, so angle and angle + pi are the same grasp; take the nearer."""
     cands = [angle + k * math.pi for k in range(-2, 3)]
+    cands = [c for c in cands if -math.pi <= c <= math.pi] or cands
     return min(cands, key=lambda c: abs(c - current))
 
 

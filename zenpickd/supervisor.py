@@ -534,7 +534,12 @@ class Supervisor:
         return {"state": self.state.value}
 
     async def rpc_stop(self) -> dict:
+        """Stop picking; returns once the pick in flight (if any) has finished."""
         await self._stop_picking()
+        for _ in range(600):
+            if not self._in_pick:
+                break
+            await asyncio.sleep(0.05)
         return {"state": self.state.value}
 
     async def rpc_pause(self) -> dict:

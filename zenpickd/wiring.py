@@ -92,29 +92,29 @@ def _construct(kind: str, cls, args: dict[str, Any], options: dict[str, Any]):
 
 
 def make_world(cfg: Config):
-    """The pybullet world for sim backends (one per daemon)."""
+    """The pybullet world for sim backends (one per daemon), built from the
+    daemon's own gripper geometry and motion limits so both sides agree."""
+    import dataclasses
+
     from drivers.gripper.geometry import FingerGeometry
-    from drivers.sim.waste import load_object_mix
-    from drivers.sim.world import World, WorldConfig
+    from drivers.sim.config import GripperConfig, WorldConfig
+    from drivers.sim.waste import ObjectMix
+    from drivers.sim.world import World
 
-    gg = cfg.gripper_geometry
-    wkw = dict(cfg.sim.world)
-    wkw.setdefault("gripper", FingerGeometry(**gg.model_dump()))
+    geom = FingerGeometry(**cfg.gripper_geometry.model_dump())
+    extra = dict(cfg.sim.world)
+    known = {f.name for f in dataclasses.fields(WorldConfig)}
+    for key in extra:
+        if key not in known:
+            raise ConfigError(f"sim.world.{key} = {extra[key]!r}: unknown; known: {sorted(known)}")
     try:
-        wcfg = WorldConfig(**wkw)
-    except TypeError as err:
+        wcfg = WorldConfig(gripper=GripperConfig(geometry=geom), limits=limits_of(cfg), **extra)
+    except (TypeError, ValueError) as err:
         raise ConfigError(f"sim.world: {err}") from None
-    mix = load_object_mix(cfg.sim.objects_file) if cfg.sim.objects_file else None
+    mix = ObjectMix.load(cfg.sim.objects_file)
     if cfg.sim.objects is not None:
-        mix = _with_count(mix, cfg.sim.objects)
+        mix = mix.model_copy(update={"count": cfg.sim.objects})
     return World(wcfg, seed=cfg.sim.seed, objects=mix)
-
-
-def _with_count(mix, count: int):
-    from drivers.sim.waste import default_object_mix
-
-    mix = mix or default_object_mix()
-    return mix.model_copy(update={"count": count}) if hasattr(mix, "model_copy") else mix
 
 
 def build_devices(cfg: Config) -> Devices:
@@ -126,7 +126,7 @@ def build_devices(cfg: Config) -> Devices:
     clock: Clock = MonotonicClock()
     sim_everything = all(d.backend == "sim" for d in kinds.values())
     if world is not None and sim_everything:
-        from drivers.sim.clock import SimClock
+        from drivers.sim.lockstep import SimClock
 
         clock = SimClock(world)
     args = {"world": world, "limits": limits_of(cfg), "clock": clock}

@@ -1,0 +1,215 @@
+"""From a depth frame to the handle to pick: heightmap -> closed handles ->
+sample -> extra openings -> features -> scores -> choice.
+
+Pure: no I/O, no asyncio; the daemon runs ``Planner.plan`` in an executor,
+the benchmark and the tools call it directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from zenpickd.perception.features import (
+    CandidateSlices,
+    FeatureConfig,
+    compute_features,
+    feature_length,
+)
+from zenpickd.perception.grid import Grid
+from zenpickd.perception.handles_types import Handles
+from zenpickd.perception.policy import Choice, choose
+
+__all__ = ["Plan", "Planner", "score_candidates"]
+
+
+@dataclass
+class Plan:
+    """Everything one decision saw and made.
+
+    heightmap (ny, nx) float32 m and unknown (ny, nx) bool; handles: every
+    closed handle found; candidates: the scored ones (sample x extra
+    openings, or all); slices: the candidates' raw slices (``slices[i]`` is
+    (3, rows, cols) float32, ``slices.unknown(i)`` the unknown flags);
+    features (N, F) float32; scores (N,) or None without a model; choice;
+    chosen: the chosen candidate as a dict (None if nothing); timings:
+    seconds per stage (heightmap, handles, sample, features, score, choose,
+    total).
+    """
+
+    heightmap: np.ndarray
+    unknown: np.ndarray
+    handles: Handles
+    candidates: Handles
+    slices: CandidateSlices
+    features: np.ndarray
+    scores: np.ndarray | None
+    choice: Choice
+    chosen: dict | None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def score_candidates(model, features: np.ndarray) -> np.ndarray:
+    """Success scores (N,) in [0, 1] of features (N, F) from ``model``.
+
+    ``model``: a scikit-learn classifier (``predict_proba``; the column of
+    class 1 is used) or the daemon's loaded model (``score(X)``).
+    """
+    if features.shape[0] == 0:
+        return np.zeros(0)
+    if hasattr(model, "predict_proba"):
+        p = np.asarray(model.predict_proba(features))
+        classes = list(getattr(model, "classes_", [0, 1]))
+        if 1 not in classes or p.ndim != 2:
+            raise ValueError(f"model must classify labels [0, 1], has classes {classes}")
+        return p[:, classes.index(1)].astype(np.float64)
+    if hasattr(model, "score"):
+        return np.asarray(model.score(features), dtype=np.float64).reshape(-1)
+    raise TypeError(f"model must have predict_proba(X) or score(X), got {type(model).__name__}")
+
+
+class Planner:
+    """Decides where to pick from a depth frame.
+
+    calib: camera-to-gantry calibration (``zenpickd.calibration``); grid: the
+    heightmap grid; gripper: ``zenpickd.gripper.GripperModel``; feature_cfg:
+    the features (its finger_thickness is replaced by the gripper's);
+    n_sample: stage-1 sample size; n_angles: closing directions searched;
+    low, p_low: the choice's low-score rule.
+    """
+
+    def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
+                 n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
+                 p_low: float = 0.05) -> None:
+        if not isinstance(grid, Grid):
+            raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
+        if n_sample < 1 or n_angles < 1:
+            raise ValueError(f"n_sample and n_angles must be >= 1, got {n_sample}, {n_angles}")
+        cfg = feature_cfg if feature_cfg is not None else FeatureConfig()
+        thickness = gripper.thickness_cells * gripper.cell
+        self.feature_cfg = dataclasses.replace(cfg, finger_thickness=thickness)
+        self.calib, self.grid, self.gripper = calib, grid, gripper
+        self.n_sample, self.n_angles = int(n_sample), int(n_angles)
+        self.low, self.p_low = float(low), float(p_low)
+        self._projector = None
+
+    @property
+    def feature_length(self) -> int:
+        return feature_length(self.feature_cfg)
+
+    def heightmap(self, depth) -> tuple[np.ndarray, np.ndarray]:
+        """(hm (ny, nx) float32 m, unknown (ny, nx) bool) of a depth frame (H, W)."""
+        from zenpickd.perception.heightmap import HeightmapProjector
+
+        d = np.asarray(depth)
+        if d.ndim != 2:
+            raise ValueError(f"depth must be a 2-D image, got shape {d.shape}")
+        p = self._projector
+        if p is None or p.image_shape != d.shape:
+            p = self._projector = HeightmapProjector(self.calib, self.grid, d.shape)
+        return p(d)
+
+    def plan(self, depth, model=None, rng: np.random.Generator | None = None, *,
+             all_handles: bool = False) -> Plan:
+        """Decide on one depth frame (H, W) (metres, or uint16 mm; 0 = invalid).
+
+        model: None (stage 1 only: a random sampled handle) or a classifier
+        (see ``score_candidates``); rng: a seeded Generator (sampling, choice);
+        all_handles: score every closed handle (with its extra openings)
+        instead of the weighted sample of n_sample; then, to bound memory,
+        ``features`` and ``slices`` hold only the chosen candidate (row 0).
+        """
+        t0 = time.perf_counter()
+        hm, unknown = self.heightmap(depth)
+        t_hm = time.perf_counter() - t0
+        plan = self.plan_heightmap(hm, unknown, model, rng, all_handles=all_handles)
+        plan.timings = {"heightmap": t_hm, **plan.timings, "total": time.perf_counter() - t0}
+        return plan
+
+    def plan_heightmap(self, hm, unknown, model=None, rng: np.random.Generator | None = None,
+                       *, all_handles: bool = False) -> Plan:
+        """Like ``plan`` from a heightmap (ny, nx) m and its unknown mask (or None)."""
+        from zenpickd.perception.handles import (
+            expand_extra_openings,
+            find_handles,
+            sample_handles,
+        )
+
+        if rng is None or not isinstance(rng, np.random.Generator):
+            raise ValueError("plan needs a seeded numpy Generator (rng=...)")
+        hm = np.asarray(hm)
+        if hm.shape != self.grid.shape:
+            raise ValueError(f"heightmap must have the grid's shape {self.grid.shape}, "
+                             f"got {hm.shape}")
+        unknown = (np.zeros(hm.shape, bool) if unknown is None
+                   else np.asarray(unknown, dtype=bool))
+        timings: dict[str, float] = {}
+        t = t_start = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal t
+            now = time.perf_counter()
+            timings[name] = now - t
+            t = now
+
+        found = find_handles(hm, self.grid, self.gripper, n_angles=self.n_angles,
+                             unknown=unknown)
+        lap("handles")
+        if all_handles:
+            return self._plan_all(hm, unknown, found, model, rng, timings, t_start)
+        base = sample_handles(found, self.n_sample, rng)
+        cands = expand_extra_openings(base, hm, self.grid, self.gripper)
+        lap("sample")
+        feats, slices = compute_features(hm, unknown, self.grid, cands, self.feature_cfg)
+        lap("features")
+        scores = None if model is None else score_candidates(model, feats)
+        lap("score")
+        choice = choose(scores, rng, n=len(cands), low=self.low, p_low=self.p_low)
+        chosen = None if choice.index is None else cands.row(choice.index)
+        lap("choose")
+        timings["total"] = time.perf_counter() - t_start
+        return Plan(hm, unknown, found, cands, slices, feats, scores, choice, chosen, timings)
+
+    #: Candidates featurized at a time when scoring every closed handle.
+    ALL_CHUNK = 2048
+
+    def _plan_all(self, hm, unknown, found: Handles, model, rng, timings, t_start) -> Plan:
+        """Every closed handle with its extra openings, in chunks of ALL_CHUNK.
+
+        To bound memory only the scores of all candidates are kept; the
+        Plan's features and slices hold the chosen candidate alone (row 0).
+        """
+        from zenpickd.perception.handles import expand_extra_openings
+
+        t = time.perf_counter()
+        parts, scores = [], []
+        t_feat = t_score = 0.0
+        step = max(1, self.ALL_CHUNK // max(1, len(self.gripper.extra_openings)))
+        for i0 in range(0, len(found), step):
+            c = expand_extra_openings(found.take(np.arange(i0, min(len(found), i0 + step))),
+                                      hm, self.grid, self.gripper)
+            parts.append(c)
+            a = time.perf_counter()
+            f, _ = compute_features(hm, unknown, self.grid, c, self.feature_cfg)
+            b = time.perf_counter()
+            if model is not None:
+                scores.append(score_candidates(model, f))
+            t_feat += b - a
+            t_score += time.perf_counter() - b
+        cands = Handles.concat(parts)
+        all_scores = None if model is None else (np.concatenate(scores) if scores
+                                                 else np.zeros(0))
+        timings["features"], timings["score"] = t_feat, t_score
+        timings["sample"] = time.perf_counter() - t - t_feat - t_score
+        t = time.perf_counter()
+        choice = choose(all_scores, rng, n=len(cands), low=self.low, p_low=self.p_low)
+        pick = cands.take(np.arange(len(cands)) == choice.index)
+        feats, slices = compute_features(hm, unknown, self.grid, pick, self.feature_cfg)
+        chosen = None if choice.index is None else cands.row(choice.index)
+        timings["choose"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t_start
+        return Plan(hm, unknown, found, cands, slices, feats, all_scores, choice, chosen,
+                    timings)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
+from scipy.spatial import ConvexHull
 
 from drivers.camera.base import Intrinsics
 from drivers.sim.config import WorldConfig
@@ -73,14 +74,16 @@ def grasp_capacity(
     """Holding capacity of a two-finger grasp.
 
     normals: per finger, the mean contact normal on the object (3,), pointing
-    from the object to the finger (unit). patches: per finger, contact patch
-    size (m). edge: contacts within 6 mm of the object's top. mu: finger-object
+    from the object to the finger (unit). patches: per finger, the grasp depth
+    (m) the pad holds along the object's side (clipped to [3, 30] mm). edge:
+    a shallow grasp (< 10 mm) on the object's upper edge. mu: finger-object
     friction; force: squeeze per finger (N).
 
     Each finger holds ``F (mu cos a - sin a)`` where ``a`` is the elevation of
-    the contact normal (a surface that faces upward, or a finger swung open on
-    its arc, squeezes the object out downward). Returns (force capacity N,
-    torsional capacity N m about the grasp axis = mu F * patch per finger).
+    the contact normal (a surface that faces upward, a slope, squeezes the
+    object out downward). Returns (force capacity N, torsional capacity N m
+    about the grasp axis = mu F * patch summed over the fingers, x 0.3 on an
+    edge).
     """
     cap_f = 0.0
     for n in normals:
@@ -89,6 +92,32 @@ def grasp_capacity(
     patch = sum(min(max(pt, 0.003), 0.03) for pt in patches)
     cap_t = mu * force * patch * (0.3 if edge else 1.0)
     return cap_f, cap_t
+
+
+def _finger_hull(s: float, he: tuple[float, float, float], taper: float = 0.12,
+                 tip: float = 0.004) -> np.ndarray:
+    """Vertices of finger ``s`` (-1 or +1) in its body frame (box half extents
+    ``he``): a bar whose lowest ``taper`` metres narrow to an edge ``tip`` long
+    on the inner face, so the closed tip is a small, visible point (calibration)."""
+    t, w, h = he
+    xin, xout = -s * t, s * t
+    top = [(x, y, h) for x in (xin, xout) for y in (-w, w)]
+    mid = [(x, y, -h + taper) for x in (xin, xout) for y in (-w, w)]
+    bot = [(xin, -0.5 * tip, -h), (xin, 0.5 * tip, -h)]
+    return np.array(top + mid + bot, dtype=float)
+
+
+def _hull_triangles(v: np.ndarray) -> list[int]:
+    """Outward-wound triangle indices of the convex hull of vertices (N, 3)."""
+    hull = ConvexHull(v)
+    c = v.mean(axis=0)
+    out = []
+    for tri in hull.simplices:
+        a, b, d = v[tri]
+        if np.dot(np.cross(b - a, d - a), a - c) < 0:
+            tri = tri[::-1]
+        out.extend(int(i) for i in tri)
+    return out
 
 
 class World:
@@ -162,11 +191,16 @@ class World:
         self._fingers = []
         self._finger_cids = []
         self._w_cmd = 0.0
+        self._w_last = 0.0
+        self._squeeze_t = 0.0
         self.gripper_target = 0.0
         for s in (-1.0, 1.0):
-            cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=he)
+            hv = _finger_hull(s, he)
+            cs = pb.createCollisionShape(p.GEOM_MESH, vertices=hv.tolist())
+            vs = pb.createVisualShape(p.GEOM_MESH, vertices=hv.tolist(),
+                                      indices=_hull_triangles(hv))
             pos, orn = self._finger_pose(s, 0.0)
-            body = pb.createMultiBody(g.finger_mass, cs, -1, pos, orn)
+            body = pb.createMultiBody(g.finger_mass, cs, vs, pos, orn)
             pb.changeDynamics(body, -1, lateralFriction=g.finger_friction,
                               activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING)
             cid = pb.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), pos,
@@ -175,33 +209,30 @@ class World:
             self._fingers.append(body)
             self._finger_cids.append(cid)
         pb.setCollisionFilterPair(self._fingers[0], self._fingers[1], -1, -1, 0)
-        # the head above the hinge: rendered, not colliding (kinematic)
-        cs = pb.createCollisionShape(p.GEOM_BOX, halfExtents=(0.06, 0.06, 0.05))
-        self._head = pb.createMultiBody(0.0, cs, -1, self._head_pos())
-        pb.setCollisionFilterGroupMask(self._head, -1, 0, 0)
 
     def _gripper_frame(self) -> tuple[np.ndarray, float]:
         pos = self.gantry.position
         return np.array([pos["x"], pos["y"], pos["z"]]), pos["yaw"]
 
-    def _head_pos(self) -> tuple[float, float, float]:
-        c, _ = self._gripper_frame()
-        top = c[2] + self.config.gripper.geometry.finger_length + 0.05
-        return (float(c[0]), float(c[1]), float(top))
-
     def _finger_pose(self, s: float, w: float) -> tuple[tuple, tuple]:
-        """Pose of finger ``s`` (-1 or +1) at opening ``w``: tip inner face at
-        s*w/2 along the closing direction, lifted on the arc."""
+        """Pose of finger ``s`` (-1 or +1) at opening ``w``: tip inner edge at
+        s*w/2 along the closing direction, lifted on the arc by ``lift(w)``.
+        Parallelogram fingers: the pads stay vertical while the tips swing."""
         geo = self.config.gripper.geometry
         c, yaw = self._gripper_frame()
         d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-        th = float(geo.angle(w))
         tip = c + d * s * (0.5 * w + 0.5 * geo.finger_thickness)
         tip[2] += float(geo.lift(w))
-        axis = -s * math.sin(th) * d + np.array([0.0, 0.0, math.cos(th)])
-        centre = tip + 0.5 * geo.finger_length * axis
-        orn = self._pb.getQuaternionFromEuler((0.0, -s * th, yaw))
+        centre = tip + np.array([0.0, 0.0, 0.5 * geo.finger_length])
+        orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
         return tuple(float(v) for v in centre), orn
+
+    def grip_force(self, w: float) -> float:
+        """Squeeze per finger (N) at opening ``w``: the linkage's lever falls
+        as the fingers swing out, F = force * (1 - 0.6 (w / max_opening)^2)."""
+        g = self.config.gripper
+        r = min(max(w, 0.0), g.geometry.max_opening) / g.geometry.max_opening
+        return g.force * (1.0 - 0.6 * r * r)
 
     def _build_camera(self) -> None:
         cc = self.config.camera
@@ -222,11 +253,26 @@ class World:
         self._proj = self._pb.computeProjectionMatrixFOV(cc.fov_v_deg, cc.width / cc.height,
                                                          self._near, self._far)
 
+    def true_projective_matrix(self) -> np.ndarray:
+        """(4, 4) M with [x y z 1] ~ M [u v 1/z' 1] from the true camera pose
+        and intrinsics: the exact calibration (ground truth, for tests/tools)."""
+        K = self.camera_intrinsics
+        Kinv = np.array([[1 / K.fx, 0, -K.cx / K.fx], [0, 1 / K.fy, -K.cy / K.fy], [0, 0, 1]])
+        A = self.camera_pose[:3, :3] @ Kinv
+        M = np.zeros((4, 4))
+        M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = A[:, 0], A[:, 1], self.camera_pose[:3, 3], A[:, 2]
+        M[3, 2] = 1.0
+        return M
+
     # ------------------------------------------------------------------ objects
     def _create_body(self, spec: WasteSpec, pos, orn) -> int:
         pb = self._pb
+        vs = -1
         if len(spec.parts) == 1 and spec.parts[0].geom == "hull":
-            cs = pb.createCollisionShape(p.GEOM_MESH, vertices=spec.parts[0].vertices.tolist())
+            hv = spec.parts[0].vertices
+            cs = pb.createCollisionShape(p.GEOM_MESH, vertices=hv.tolist())
+            vs = pb.createVisualShape(p.GEOM_MESH, vertices=hv.tolist(),
+                                      indices=_hull_triangles(hv))
             com = (0.0, 0.0, 0.0)
         else:
             vols = np.array([np.prod(pt.half_extents) for pt in spec.parts])
@@ -238,7 +284,7 @@ class World:
                 collisionFramePositions=[list(o - com_v) for o in offs],
             )
             com = (0.0, 0.0, 0.0)
-        body = pb.createMultiBody(spec.mass, cs, -1, pos, orn, baseInertialFramePosition=com)
+        body = pb.createMultiBody(spec.mass, cs, vs, pos, orn, baseInertialFramePosition=com)
         act = p.ACTIVATION_STATE_ENABLE_SLEEPING if self.config.sleeping else \
             p.ACTIVATION_STATE_DISABLE_SLEEPING
         pb.changeDynamics(body, -1, lateralFriction=spec.friction, restitution=0.05,
@@ -378,10 +424,10 @@ class World:
         dw = self.gripper_target - self._w_cmd
         step = cfg.gripper.speed * h
         self._w_cmd += max(-step, min(step, dw))
+        f_grip = self.grip_force(self._w_last)
         for s, cid in zip((-1.0, 1.0), self._finger_cids, strict=True):
             pos, orn = self._finger_pose(s, self._w_cmd)
-            pb.changeConstraint(cid, pos, orn, maxForce=cfg.gripper.force)
-        pb.resetBasePositionAndOrientation(self._head, self._head_pos(), (0, 0, 0, 1))
+            pb.changeConstraint(cid, pos, orn, maxForce=f_grip)
         self._drive_belt()
         if self._grasp is not None:
             gp, go = self._gripper_pose_world()
@@ -457,7 +503,7 @@ class World:
             return max(vs) > vg + 0.01
 
     def _grasp_logic(self) -> None:
-        w = self._opening_true()
+        w = self._w_last = self._opening_true()
         if self._grasp is not None:
             if self.gripper_target > w + 0.005:
                 self._release()
@@ -472,8 +518,13 @@ class World:
             return
         if self.gripper_target > w + 0.005:   # opening: a new grasp may be tried
             self._rejected = None
+            self._squeeze_t = 0.0
             return
         if self._w_cmd > w - 0.003:           # not squeezing anything
+            self._squeeze_t = 0.0
+            return
+        self._squeeze_t += self.config.physics_dt
+        if self._squeeze_t < 0.05:           # let the contact manifold build up
             return
         pb = self._pb
         c0 = pb.getContactPoints(bodyA=self._fingers[0])
@@ -491,18 +542,19 @@ class World:
     def _try_attach(self, body: int, c0: list, c1: list) -> None:
         pb = self._pb
         o = self._objs[body]
-        cfg = self.config.gripper
-        normals, patches, mids = [], [], []
+        normals, mids = [], []
         for cs in (c0, c1):
             n = np.mean([c[7] for c in cs], axis=0)    # normal on B (object) toward A (finger)
             normals.append(n / (np.linalg.norm(n) + 1e-12))
-            pts = np.array([c[6] for c in cs])         # positionOnB (object surface)
-            patches.append(float(np.ptp(pts, axis=0).max()) if len(pts) > 1 else 0.0)
-            mids.append(pts.mean(axis=0))
-        aabb = pb.getAABB(body)
-        z_top = aabb[1][2]
-        edge = max(m[2] for m in mids) > z_top - 0.006
-        cap_f, cap_t = grasp_capacity(normals, patches, edge, o.spec.friction, cfg.force)
+            mids.append(np.array([c[6] for c in cs]).mean(axis=0))   # positionOnB
+        # grasp depth: how far down the object's side the finger tips reach
+        z_top = pb.getAABB(body)[1][2]
+        tip_z = self.gantry.position["z"] + float(self.config.gripper.geometry.lift(self._w_last))
+        depth = max(0.0, z_top - max(tip_z, min(m[2] for m in mids) - 0.01))
+        patches = [depth, depth]
+        edge = depth < 0.01
+        cap_f, cap_t = grasp_capacity(normals, patches, edge, o.spec.friction,
+                                      self.grip_force(self._w_last))
         com = np.array(pb.getBasePositionAndOrientation(body)[0])
         axis = mids[1] - mids[0]
         axis[2] = 0.0
@@ -638,8 +690,12 @@ class World:
         P = np.stack([X, Y, z], axis=-1)
         du = np.zeros_like(P)
         dv = np.zeros_like(P)
-        du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-        dv[1:-1] = P[2:] - P[:-2]
+        # one-sided differences toward the neighbour of closer depth, so that
+        # depth edges (an object in front of the belt) are not taken as surfaces
+        fu, bu = P[:, 2:] - P[:, 1:-1], P[:, 1:-1] - P[:, :-2]
+        du[:, 1:-1] = np.where((np.abs(fu[..., 2]) < np.abs(bu[..., 2]))[..., None], fu, bu)
+        fv, bv = P[2:] - P[1:-1], P[1:-1] - P[:-2]
+        dv[1:-1] = np.where((np.abs(fv[..., 2]) < np.abs(bv[..., 2]))[..., None], fv, bv)
         nrm = np.cross(du, dv)
         norms = np.linalg.norm(nrm, axis=-1) * np.linalg.norm(P, axis=-1) + 1e-12
         cosang = np.abs((nrm * P).sum(-1)) / norms

@@ -85,3 +85,75 @@ def test_choice_is_the_argmax_or_nothing(scores, seed):
 def test_bad_inputs_are_refused(args, kw, err):
     with pytest.raises(err):
         choose(*args, **kw)
+
+
+# -- the planner ---------------------------------------------------------------
+
+def _scene():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import synthetic as S
+
+    from zenpickd.gripper import GripperModel
+    from zenpickd.perception.grid import Grid
+    from zenpickd.perception.pipeline import Planner
+
+    grid = Grid()
+    cam = S.oblique_camera()
+    boxes = S.random_pile(np.random.default_rng(0), 10, grid)
+    depth = S.render_boxes(boxes, cam, noise_rng=np.random.default_rng(1))
+    return Planner(cam.calibration(), grid, GripperModel(cell=grid.cell), n_sample=50), depth
+
+
+class ConstantModel:
+    classes_ = np.array([0, 1])
+
+    def __init__(self, p):
+        self.p = p
+
+    def predict_proba(self, x):
+        return np.column_stack([1 - self.p(x), self.p(x)])
+
+
+def test_planner_without_model_picks_a_sampled_candidate():
+    from zenpickd.perception.features import feature_length
+
+    planner, depth = _scene()
+    plan = planner.plan(depth, None, rng(0))
+    n = len(plan.candidates)
+    assert n > 0 and len(plan.handles) >= 50
+    assert plan.features.shape == (n, feature_length(planner.feature_cfg))
+    assert plan.choice.reason == "stage1_random" and plan.scores is None
+    assert plan.chosen == plan.candidates.row(plan.choice.index)
+    assert plan.slices[plan.choice.index].shape == (3, 80, 39)
+    assert set(plan.timings) >= {"heightmap", "handles", "sample", "features", "score",
+                                 "total"}
+
+
+def test_planner_takes_the_model_best_and_skips_an_empty_looking_belt():
+    planner, depth = _scene()
+    # the model likes tall handles: the chosen one is the tallest candidate
+    plan = planner.plan(depth, ConstantModel(lambda x: np.clip(x[:, -1] * 5, 0, 1)), rng(1))
+    assert plan.choice.reason == "best"
+    assert plan.chosen["z"] == pytest.approx(plan.candidates.z.max())
+    low = [planner.plan(depth, ConstantModel(lambda x: np.full(len(x), 0.01)), rng(s)).choice
+           for s in range(5)]
+    assert {c.reason for c in low} <= {"nothing_worth_picking", "low_score_try"}
+
+
+def test_bench_quick_reports_the_figures():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "tools" / "bench_perception.py"),
+                          "--quick"], capture_output=True, text=True, timeout=240, check=True)
+    figures = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in ("decision_ms", "all_handles_ms", "dtcwt_speedup", "heightmap_ms",
+                "handles_ms", "features_ms", "score_ms"):
+        assert key in figures
+    assert figures["candidates"] > 0 and figures["dtcwt_speedup"] > 1

@@ -31,7 +31,7 @@ from zenpickd.logs import get_logger
 from zenpickd.notify import Notifier, watchdog_interval
 from zenpickd.picking import PhaseTimeout, Picker, PickResult, PickSettings
 from zenpickd.trainer_link import TrainerLink
-from zenpickd.wiring import Devices, build_devices, limits_of
+from zenpickd.wiring import Devices, build_devices, limits_of, stop_emulators
 
 log = get_logger("zenpickd.supervisor")
 
@@ -277,6 +277,7 @@ class Supervisor:
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(dev.close(), 2.0)
                 log.debug("closed", device=name)
+            stop_emulators(self.devices.emulators)
             w = self.devices.world
             if w is not None and hasattr(w, "close"):
                 with contextlib.suppress(Exception):

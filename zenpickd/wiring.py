@@ -117,22 +117,96 @@ def make_world(cfg: Config):
     return World(wcfg, seed=cfg.sim.seed, objects=mix)
 
 
+class _Realtime:
+    """Steps the world against the wall clock in a thread (for wire emulators)."""
+
+    def __init__(self, world) -> None:
+        import threading
+
+        self.world, self._stop = world, threading.Event()
+        self._thread = threading.Thread(target=world.run_realtime, args=(self._stop,),
+                                        name="world-realtime", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def start_emulators(cfg: Config, world, options: dict[str, dict]) -> list:
+    """Start the emulator of every device whose options say ``emulate = true``,
+    on ``world``; fills in the addresses they got (pty path, TCP port) in
+    ``options`` (kind -> driver options). Returns objects with ``stop()``."""
+    started: list = [_Realtime(world)]
+    park = world.config.park
+    home = dict(zip(("x", "y", "z", "yaw"), park.as_tuple(), strict=True))
+    want = {k: bool(d.options.get("emulate")) for k, d in
+            (("camera", cfg.camera), ("gantry", cfg.gantry), ("gripper", cfg.gripper),
+             ("plc", cfg.plc))}
+    if want["plc"] and cfg.plc.backend == "modbus":
+        from drivers.emulators.modbus_plc import ModbusPlcEmulator
+
+        emu = ModbusPlcEmulator(world, host="127.0.0.1", port=0,
+                                drive_gripper=cfg.gripper.backend == "plc")
+        port = emu.start()
+        started.append(emu)
+        options["plc"]["port"] = port
+        if cfg.gripper.backend == "plc":
+            options["gripper"]["port"] = port
+    if want["gantry"] and cfg.gantry.backend == "canopen":
+        from drivers.emulators.cia402 import Cia402Gantry
+
+        o = options["gantry"]
+        emu = Cia402Gantry(world, channel=o.get("channel", "zenpick"),
+                           interface=o.get("interface", "virtual"), home_positions=home)
+        emu.start()
+        started.append(emu)
+    if want["gantry"] and cfg.gantry.backend == "serial":
+        from drivers.emulators.grbl import GrblEmulator
+
+        emu = GrblEmulator(world, home_positions=home)
+        options["gantry"]["port"] = emu.start()
+        started.append(emu)
+    if want["gripper"] and cfg.gripper.backend == "canopen":
+        from drivers.emulators.cia401 import Cia401Gripper
+
+        o = options["gripper"]
+        emu = Cia401Gripper(world, channel=o.get("channel", "zenpick"),
+                            interface=o.get("interface", "virtual"))
+        emu.start()
+        started.append(emu)
+    return started
+
+
 def build_devices(cfg: Config) -> Devices:
     kinds = {"camera": cfg.camera, "gantry": cfg.gantry, "gripper": cfg.gripper, "plc": cfg.plc}
-    needs_world = any(d.backend == "sim" for d in kinds.values()) or any(
-        d.options.get("emulate") for d in kinds.values()
-    )
+    needs_world = any(d.backend == "sim" or d.options.get("emulate") for d in kinds.values())
     world = make_world(cfg) if needs_world else None
+    options = {k: {o: v for o, v in d.options.items() if o != "emulate"}
+               for k, d in kinds.items()}
     clock: Clock = MonotonicClock()
-    sim_everything = all(d.backend == "sim" for d in kinds.values())
-    if world is not None and sim_everything:
+    emulators: list = []
+    if world is not None and all(d.backend == "sim" for d in kinds.values()):
         from drivers.sim.lockstep import SimClock
 
-        clock = SimClock(world)
+        clock = SimClock(world)  # lockstep: the world moves when awaited
+    elif world is not None:
+        emulators = start_emulators(cfg, world, options)  # the world runs in wall time
     args = {"world": world, "limits": limits_of(cfg), "clock": clock}
     built = {}
-    for kind, dev in kinds.items():
-        cls = _load(kind, dev.backend)
-        opts = {k: v for k, v in dev.options.items() if k != "emulate"}
-        built[kind] = _construct(kind, cls, args, opts)
-    return Devices(clock=clock, world=world, **built)
+    try:
+        for kind, dev in kinds.items():
+            cls = _load(kind, dev.backend)
+            built[kind] = _construct(kind, cls, args, options[kind])
+    except BaseException:
+        stop_emulators(emulators)
+        raise
+    return Devices(clock=clock, world=world, emulators=emulators, **built)
+
+
+def stop_emulators(emulators: list | None) -> None:
+    for emu in reversed(emulators or []):
+        try:
+            emu.stop()
+        except Exception:  # stopping one must not keep the others running
+            pass

@@ -1,8 +1,8 @@
 """Benchmark: retrain time and held-out ROC AUC of the stage-2 forest as data grows.
 
 For each training size (default 1k, 10k, 50k attempts) it fits the project's
-forest (``zenpickd.learning.forest.make_forest``, out-of-bag score included,
-as a trainer round does) and, in the same run, a default
+forest (``zenpickd.learning.forest.make_forest``; the timing includes the
+out-of-bag score, as in a trainer round) and, in the same run, a default
 ``RandomForestClassifier(n_estimators=100, n_jobs=2)``; both are scored on
 the same held-out set. Prints a table, then ONE JSON line of figures.
 
@@ -182,9 +182,11 @@ def main(argv: list[str] | None = None) -> int:
         times, aucs, oobs = [], [], []
         for r in range(args.repeats):
             m = make_forest(n, seed=r)
-            times.append(_fit(m, x, y))
+            t0 = time.perf_counter()
+            m.fit(x, y)
+            oobs.append(oob_roc_auc(m, x, y))  # part of a trainer round: timed with the fit
+            times.append(time.perf_counter() - t0)
             aucs.append(float(roc_auc_score(yt, m.predict_proba(xt)[:, 1])))
-            oobs.append(oob_roc_auc(m, y))
         fit_s, auc = statistics.median(times), statistics.median(aucs)
         d_fit = d_auc = None
         if not args.no_default:

@@ -50,7 +50,7 @@ def forest_settings(n_samples: int) -> dict[str, Any]:
         "bootstrap": True,
         # a fraction (0, 1] or None = all; cap the draw at MAX_SAMPLES rows
         "max_samples": None if n_samples <= MAX_SAMPLES else MAX_SAMPLES / n_samples,
-        "oob_score": True,  # keeps oob_decision_function_ for oob_roc_auc
+        "oob_score": False,  # oob_roc_auc does it on a subsample, far cheaper
         "n_jobs": N_JOBS,
         "class_weight": None,
     }
@@ -63,17 +63,31 @@ def make_forest(n_samples: int, seed: int = 0, **overrides: Any) -> ExtraTreesCl
     return ExtraTreesClassifier(random_state=seed, **kw)
 
 
-def oob_roc_auc(forest: Any, y: np.ndarray) -> float | None:
-    """ROC AUC of the out-of-bag success votes of a forest fitted with ``oob_score=True``.
+def oob_roc_auc(
+    forest: Any, x: np.ndarray, y: np.ndarray, max_rows: int = 5000, seed: int = 0
+) -> float | None:
+    """Out-of-bag ROC AUC of a fitted bootstrap forest, on at most ``max_rows`` rows.
 
-    Each row is scored only by the trees that did not draw it. None when it
-    cannot be computed (one class only, or no out-of-bag votes).
+    Each row is scored only by the trees that did not draw it (from the
+    public ``estimators_samples_``). A random subset of rows keeps this cheap
+    at 50k attempts (sklearn's own OOB pass copies the whole out-of-bag
+    matrix for every tree). None when it cannot be computed (one class).
     """
-    oob = getattr(forest, "oob_decision_function_", None)
-    if oob is None or len(np.unique(y)) < 2:
+    n = x.shape[0]
+    rows = np.arange(n)
+    if n > max_rows:
+        rows = np.sort(np.random.default_rng(seed).choice(n, max_rows, replace=False))
+    xs, ys = x[rows], y[rows]
+    if len(np.unique(ys)) < 2:
         return None
-    p = oob[:, 1]
-    ok = np.isfinite(p)
-    if ok.sum() < 2 or len(np.unique(y[ok])) < 2:
+    votes = np.zeros(len(rows))
+    seen = np.zeros(len(rows))
+    for tree, inbag in zip(forest.estimators_, forest.estimators_samples_):
+        oob = ~np.isin(rows, inbag)
+        if oob.any():
+            votes[oob] += tree.predict_proba(xs[oob])[:, 1]
+            seen[oob] += 1
+    ok = seen > 0
+    if len(np.unique(ys[ok])) < 2:
         return None
-    return float(roc_auc_score(y[ok], p[ok]))
+    return float(roc_auc_score(ys[ok], votes[ok] / seen[ok]))

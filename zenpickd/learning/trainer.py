@@ -125,7 +125,7 @@ class Trainer:
             warnings.simplefilter("ignore", UserWarning)  # "some inputs have no OOB score"
             forest.fit(x, y)
         fit_s = time.perf_counter() - t1
-        oob = oob_roc_auc(forest, y)
+        oob = oob_roc_auc(forest, x, y, seed=cfg.seed)
         if self.stop.is_set():
             log.info("round_abandoned", reason="stopping", samples=n)
             return {"event": "round_failed", "reason": "stopping"}

@@ -31,7 +31,7 @@ def make_attempt(i: int, f: int = 16, schema: int = 1, label: int | None = None)
         slices=rng.uniform(0, 0.2, (3, 80, 39)).astype(np.float32),
         score=0.5, model_version=3, clock_time=float(i),
         timings={"approach": 0.4, "lift": 0.3}, extra={"note": "t"},
-    )  # fmt: skip
+    )
 
 
 def test_round_trip_features_labels_and_slices(tmp_path):
@@ -210,7 +210,7 @@ def test_sigkill_of_the_writer_loses_no_acknowledged_attempt(tmp_path):
         p = subprocess.Popen(
             [sys.executable, "-c", WRITER, str(path), str(k)],
             stdout=subprocess.PIPE, env=env, cwd=REPO,
-        )  # fmt: skip
+        )
         assert p.stdout.readline().strip() == b"ready"
         time.sleep(rnd.uniform(0.0, 0.06))
         p.send_signal(signal.SIGKILL)

@@ -234,7 +234,7 @@ class AttemptStore:
             None if a.model_version is None else int(a.model_version),
             int(a.label), a.label_source,
             json.dumps(a.timings), json.dumps(a.extra),
-        )  # fmt: skip
+        )
         cur = self._con.execute(
             "INSERT INTO attempts (wall_time, clock_time, x, y, z, angle, opening, extra,"
             " schema_version, feature_length, features, slices, slices_shape, slices_dtype,"

@@ -60,7 +60,8 @@ class PickSettings:
     chute: tuple[float, float, float] = (0.75, 1.3, 0.45)
     slip_opening: float = 0.012
     phase_timeout: float = 10.0
-    z_min: float = -0.02
+    z_min: float = 0.0
+    """Lowest gantry z (m): the closed tips at the belt surface."""
 
 
 @dataclass

@@ -1,0 +1,130 @@
+"""The pick state machine against the sim: a box on a stopped and on a moving
+belt is picked into the chute (conveyor tracking), an empty belt is labelled
+a failure by the opening sensor, and phases are reported."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import pytest
+
+from drivers.camera.sim import SimCamera
+from drivers.gantry.base import MotionLimits, Pose
+from drivers.gantry.sim import SimGantry
+from drivers.gripper.sim import SimGripper
+from drivers.plc.sim import SimPlc
+from drivers.sim.lockstep import SimClock
+from drivers.sim.waste import ObjectMix, Part, WasteSpec
+from drivers.sim.world import World
+from zenpickd.calibration import ProjectiveCalibration
+from zenpickd.gripper import GripperModel
+from zenpickd.perception.grid import Grid
+from zenpickd.perception.pipeline import Planner
+from zenpickd.perception.policy import Choice
+from zenpickd.picking import Picker, PickSettings, gripper_yaw, move_time
+
+EMPTY = ObjectMix(count=0, kinds={})
+BOX = WasteSpec("brick", [Part("box", half_extents=(0.05, 0.035, 0.03))], 0.4, 0.8,
+                (0.10, 0.07, 0.06))
+
+
+class FixedPlanner:
+    """Runs the real planner on the frame, then grasps a box of known pose
+    across its narrow (y) side: the state machine and the conveyor tracking
+    are under test here, not the choice (tests/test_policy.py covers that)."""
+
+    def __init__(self, planner: Planner, handle: dict) -> None:
+        self.planner, self.handle = planner, handle
+
+    def plan(self, depth, model, rng):
+        plan = self.planner.plan(depth, model, rng)
+        plan.choice = Choice(index=0, score=None, reason="test")
+        plan.chosen = dict(self.handle)
+        return plan
+
+
+def _across(x: float, y: float) -> dict:
+    return {"x": x, "y": y, "z": 0.0, "angle": math.pi / 2, "opening": 0.07, "extra": 0.04,
+            "weight": 0.06}
+
+
+def _picker(world, planner, belt_speed=0.0):
+    lim = MotionLimits()
+    geom = world.config.gripper.geometry
+    return Picker(camera=SimCamera(world), gantry=SimGantry(world, lim),
+                  gripper=SimGripper(world), plc=SimPlc(world), clock=SimClock(world),
+                  planner=planner, model_slot=None, geometry=geom, limits=lim,
+                  settings=PickSettings(chute=world.config.chute.throw.as_tuple()[:3]),
+                  rng=np.random.default_rng(0))
+
+
+async def _up(p: Picker):
+    await p.camera.open()
+    for d in (p.gantry, p.gripper, p.plc):
+        await d.connect()
+    await p.gantry.home()
+
+
+def _planner(world):
+    cal = ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
+                                max_residual=0.0)
+    return Planner(cal, Grid(), GripperModel(world.config.gripper.geometry))
+
+
+@pytest.mark.parametrize("belt_speed", [0.0, 0.1])
+def test_isolated_box_goes_to_the_chute(belt_speed):
+    w = World(seed=1, objects=EMPTY)
+    body = w.add_object(BOX, (0.5, 0.5, 0.031))
+    w.step(0.5)
+
+    async def main():
+        picker = _picker(w, None)
+        await _up(picker)
+        if belt_speed:
+            await picker.plc.belt_run(belt_speed)
+            picker.belt_speed = belt_speed
+        x0 = w.object_pose(body)[0][0]
+        picker.planner = FixedPlanner(_planner(w), _across(x0, 0.5))
+        chute0 = w.chute_count
+        res = await picker.pick()
+        return res, chute0
+
+    res, chute0 = asyncio.run(main())
+    assert res.verdict == "success", res.reason
+    assert w.chute_count == chute0 + 1
+    for phase in ("capture", "plan", "approach", "descend", "close", "lift", "verify", "throw"):
+        assert res.phases[phase] >= 0.0, phase
+    assert res.phases["cycle"] > 0.5
+
+
+def test_empty_belt_pick_is_a_failure_by_the_opening_sensor():
+    w = World(seed=2, objects=EMPTY)
+    w.add_object(BOX, (0.5, 0.5, 0.031))
+    w.step(0.5)
+
+    async def main():
+        picker = _picker(w, None)
+        await _up(picker)
+        # aim next to the box: the fingers close on nothing
+        picker.planner = FixedPlanner(_planner(w), _across(1.2, 0.2))
+        return await picker.pick()
+
+    res = asyncio.run(main())
+    assert res.verdict == "failure" and res.reason == "closed_on_nothing"
+
+
+def test_gripper_yaw_is_the_nearer_equivalent_within_travel():
+    assert gripper_yaw(0.1, 0.0) == pytest.approx(0.1)
+    assert gripper_yaw(3.0, 0.0) == pytest.approx(3.0 - math.pi)
+    y = gripper_yaw(3.0, 3.1)
+    assert -math.pi <= y <= math.pi and y == pytest.approx(3.0)
+
+
+def test_move_time_matches_the_trapezoid():
+    lim = MotionLimits(v_xy=2.0, a_xy=10.0)
+    # 1 m: 0.2 s to 2 m/s over 0.2 m each end, 0.6 m cruise at 2 m/s
+    assert move_time(Pose(0, 0, 0), Pose(1, 0, 0), lim) == pytest.approx(0.7)
+    # 0.1 m: triangular, 2 sqrt(d / a)
+    assert move_time(Pose(0, 0, 0), Pose(0, 0.1, 0), lim) == pytest.approx(2 * math.sqrt(0.01))

@@ -45,6 +45,8 @@ class CellConfig(_Strict):
     """Stop picking after this many attempts (0 = never); the daemon exits
     afterwards when ``exit_when_done`` is set."""
     exit_when_done: bool = False
+    exit_on_fault: bool = False
+    """Exit (code 1) instead of waiting in FAULT: for unattended experiments."""
     calibration_file: Path | None = None
     """Defaults to ``state_dir/calibration.json``."""
 

@@ -79,6 +79,8 @@ class Supervisor:
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
         self._store_pool = ThreadPoolExecutor(1, thread_name_prefix="store")
         self._tasks: list[asyncio.Task] = []
+        self.trainer_stderr = None
+        """File for the trainer subprocess's logs (None: inherit ours)."""
         self.observers: list = []
         """Callables ``f(supervisor, PickResult)`` run after every pick (tools use
         them to score experiments against the sim's ground truth)."""
@@ -250,7 +252,7 @@ class Supervisor:
         self.trainer = TrainerLink(
             db=self.cfg.db_path, models=self.cfg.models_dir, min_samples=lc.min_samples,
             min_per_class=lc.min_per_class, keep=lc.keep_models,
-            on_published=self._on_model_published,
+            on_published=self._on_model_published, stderr=self.trainer_stderr,
         )
         self._spawn(self.trainer.run(), "trainer")
 
@@ -314,6 +316,9 @@ class Supervisor:
             self._set_state(State.FAULT)
             log.error("safe_stop", reason=reason)
             await self._halt_all(reason)
+            if self.cfg.cell.exit_on_fault:
+                self.exit_code = 1
+                self.request_stop(f"fault: {reason}")
         finally:
             self._safe_stopping = False
 

@@ -27,12 +27,13 @@ class TrainerLink:
     def __init__(self, *, db: Path, models: Path, min_samples: int = 20,
                  min_per_class: int = 3, keep: int = 5,
                  on_published: Callable[[dict], Awaitable[None]] | None = None,
-                 python: str = sys.executable) -> None:
+                 python: str = sys.executable, stderr=None) -> None:
         self.argv = [python, "-m", "zenpickd.learning.trainer", "--db", str(db),
                      "--models", str(models), "--schedule", "stdin",
                      "--min-samples", str(min_samples), "--min-per-class", str(min_per_class),
                      "--keep", str(keep)]
         self.on_published = on_published
+        self.stderr = stderr  # where the trainer's logs go (None: ours)
         self.state = "starting"
         self.restarts = 0
         self.last_event: dict | None = None
@@ -46,7 +47,7 @@ class TrainerLink:
             try:
                 self._proc = await asyncio.create_subprocess_exec(
                     *self.argv, stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
-                    stderr=None)
+                    stderr=self.stderr)
             except OSError as err:
                 self.state = f"cannot start: {err}"
                 log.error("trainer_spawn_failed", error=str(err))

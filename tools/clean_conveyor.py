@@ -1,0 +1,157 @@
+"""The paper's second experiment: picking a conveyor clean.
+
+An 80-object pile on the belt in ``clean`` mode: the belt stands while the
+working area holds material worth picking; when nothing worth picking
+remains it advances a short distance. Training every 10 s (of simulated
+time) from the beginning, or from a warm start (``--warm-start DB``, e.g. a
+learning-curve run's attempt store, as the paper's run followed an initial
+learning period). The merry-go-round is off: what reaches the chute stays
+there. Ends when the belt has carried the whole pile through the working
+area, or at the time limit.
+
+Counts by ground truth: objects in the chute, lost (off the belt, on the
+floor or carried downstream past the working area), left (still upstream or
+in the working area). Snapshot PNGs of the heightmap at start, middle, end.
+Prints a table; the last line is one JSON object.
+
+    python tools/clean_conveyor.py [--objects 80] [--seed 0] [--warm-start DB] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tools import experiment as ex
+
+
+class Ender:
+    """Observer that stops the daemon once no object is left upstream or in
+    the working area (the pile has been carried through), or at the limit."""
+
+    def __init__(self, limit_s: float) -> None:
+        self.limit_s = limit_s
+        self.reason = "running"
+
+    def left(self, world) -> int:
+        w = world.count_where()
+        return w.get("working", 0) + w.get("upstream", 0) + w.get("held", 0)
+
+    def __call__(self, sup, res) -> None:
+        world = sup.devices.world
+        if self.left(world) == 0:
+            self.reason = "pile carried through"
+        elif sup.devices.clock.now() > self.limit_s:
+            self.reason = "time limit"
+        else:
+            return
+        sup.request_stop(self.reason)
+
+
+def snapshots_png(snaps, grid, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(snaps), figsize=(4.2 * len(snaps), 3.4), squeeze=False)
+    ext = grid.extent
+    for ax, (label, hm) in zip(axes[0], snaps, strict=True):
+        im = ax.imshow(np.clip(hm, 0, 0.3), origin="lower", extent=ext, cmap="viridis",
+                       vmin=0, vmax=0.3)
+        ax.set_title(label)
+        ax.set_xlabel("x (m, belt travel)")
+        ax.set_ylabel("y (m)")
+    fig.colorbar(im, ax=axes[0].tolist(), label="height (m)", shrink=0.8)
+    fig.suptitle("Working area heightmap while picking the conveyor clean")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", type=int, default=80)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--objects-config", type=Path, default=None, help="object-mix TOML")
+    ap.add_argument("--warm-start", type=Path, default=None,
+                    help="attempt store to start from (copied, not modified)")
+    ap.add_argument("--limit", type=float, default=1800.0, help="simulated seconds")
+    ap.add_argument("--out", type=Path, default=Path("out/clean_conveyor"))
+    ap.add_argument("--quick", action="store_true", help="tiny run for tests")
+    args = ap.parse_args(argv)
+    objects, limit = args.objects, args.limit
+    if args.quick:
+        objects, limit = min(objects, 6), min(limit, 60.0)
+    state = args.out / "state"
+    if state.exists():
+        import shutil
+
+        shutil.rmtree(state)
+    extra = {"cell": {"mode": "clean", "max_picks": 0},
+             "sim": {"objects": objects, "world": {"return_delay": 1e9}},
+             "learning": {"schedule": "interval", "interval": 10.0, "lockstep": True}}
+    if args.quick:
+        extra["learning"].update(min_samples=10, min_per_class=2)
+    if args.objects_config is not None:
+        extra["sim"]["objects_file"] = str(args.objects_config)
+    ov = ex.overrides(state, args.seed, extra)
+    ender = Ender(limit)
+    scorer = ex.Scorer(keep_heightmaps=True)
+
+    def ready(sup):
+        scorer.start(sup.devices.world)
+
+    calib = args.out.parent / "calibration.json"
+    t0 = time.perf_counter()
+    sup = ex.run(state, ov, [scorer, ender], on_ready=ready,
+                 calibration=calib if calib.exists() else None, warm_db=args.warm_start)
+    wall = time.perf_counter() - t0
+    world = sup.devices.world if sup.devices else None
+    counts = {"in_chute": 0, "lost": 0, "left": objects}
+    if world is not None:
+        gt = world.ground_truth().values()
+        where = [o["where"] for o in gt]
+        counts = {
+            "in_chute": sum(w == "in_chute" for w in where),
+            "lost": sum(w in ("lost", "floor", "downstream") for w in where),
+            "left": sum(w in ("working", "upstream", "held") for w in where),
+        }
+    rows = scorer.rows
+    ex.write_csv(rows, args.out / "attempts.csv")
+    png = args.out / "snapshots.png"
+    hms = scorer.heightmaps
+    if hms:
+        picks = [hms[0], hms[len(hms) // 2], hms[-1]]
+        labels = ["start", "middle", "end"]
+        snapshots_png([(f"{lab} (after {n} attempts)", hm.astype(np.float32))
+                       for lab, (n, hm) in zip(labels, picks, strict=True)], _grid(sup), png)
+    res = {
+        "objects": objects, **counts, "attempts": len(rows),
+        "success_rate": float(np.mean([r.verdict_sensor for r in rows])) if rows else None,
+        "cycle_s_median": float(np.median([r.cycle_s for r in rows])) if rows else None,
+        "label_noise": ex.label_noise(rows), "ended": ender.reason, "fault": sup.fault,
+        "sim_s": round(sup.devices.clock.now(), 1) if sup.devices else None,
+        "wall_s": round(wall, 1), "png": str(png) if hms else None,
+    }
+    print(f"objects {objects}: in chute {counts['in_chute']}, lost {counts['lost']}, "
+          f"left {counts['left']}; attempts {len(rows)}, success "
+          f"{res['success_rate']}, cycle median {res['cycle_s_median']} s ({ender.reason})")
+    print(ex.dump(res))
+    return 0
+
+
+def _grid(sup):
+    from zenpickd.perception.grid import Grid
+
+    return Grid(**sup.cfg.grid.model_dump())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

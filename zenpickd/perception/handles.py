@@ -51,43 +51,75 @@ def closed_handles_on_line_reference(h) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _line_pairs(h, stack, out0, out1, n):
-    """Append the closed handles of h to out0/out1 from index n; returns new n."""
+def _line_pairs(h, stack, cover, out0, out1, outm, n):
+    """Append the closed handles of h to out0/out1 from index n; returns new n.
+
+    outm gets each pair's interior maximum max(h[s0+1 .. s1-1]). ``cover[p]``
+    is the max of h over the cells after the stack entry below p up to entry
+    p itself (all of them popped, so every cell is covered once): the pops at
+    s1 merge the covers of the popped entries, which is exactly the interior
+    of the pair (below, s1). O(1) extra per pop.
+    """
     top = 0
     for s1 in range(h.size):
         hs = h[s1]
+        acc = -np.inf
         while top > 0 and h[stack[top - 1]] > hs:
             top -= 1
+            c = cover[top]
+            if c > acc:
+                acc = c
             if top > 0:
                 out0[n] = stack[top - 1]
                 out1[n] = s1
+                outm[n] = acc
                 n += 1
         if top > 0 and h[stack[top - 1]] == hs:
             top -= 1
+            c = cover[top]
+            if c > acc:
+                acc = c
         stack[top] = s1
+        cover[top] = acc if acc > hs else hs
         top += 1
     return n
 
 
 @numba.njit(cache=True)
-def _closed_handles_nb(h):
+def _closed_handles_nb(h, min_rise):
     n = h.size
     stack = np.empty(max(n, 1), np.int64)
+    cover = np.empty(max(n, 1), h.dtype)
     out0 = np.empty(max(n, 1), np.int64)
     out1 = np.empty(max(n, 1), np.int64)
-    k = _line_pairs(h, stack, out0, out1, 0)
+    outm = np.empty(max(n, 1), h.dtype)
+    k = _line_pairs(h, stack, cover, out0, out1, outm, 0)
+    keep = np.empty(k, np.bool_)
+    m = 0
+    for q in range(k):
+        keep[q] = outm[q] - max(h[out0[q]], h[out1[q]]) >= min_rise
+        m += keep[q]
     order = np.argsort(out0[:k] * (n + 1) + out1[:k])
-    res = np.empty((k, 2), np.int64)
-    for i in range(k):
-        res[i, 0] = out0[order[i]]
-        res[i, 1] = out1[order[i]]
+    res = np.empty((m, 2), np.int64)
+    i = 0
+    for q in range(k):
+        if keep[order[q]]:
+            res[i, 0] = out0[order[q]]
+            res[i, 1] = out1[order[q]]
+            i += 1
     return res
 
 
-def closed_handles_on_line(h) -> np.ndarray:
-    """All closed handles (k, 2) int64 rows (s0, s1) of h (n,), sorted (numba)."""
+def closed_handles_on_line(h, *, min_rise: float = 0.0) -> np.ndarray:
+    """Closed handles (k, 2) int64 rows (s0, s1) of h (n,), sorted (numba).
+
+    With ``min_rise`` > 0 (m) only those whose interior rises at least that
+    much above the higher contact, max(h[s0+1 .. s1-1]) - max(h[s0], h[s1])
+    >= min_rise, are kept (every closed handle rises by > 0, so min_rise = 0
+    gives the plain definition).
+    """
     a = np.ascontiguousarray(np.asarray(h, dtype=np.float64).ravel())
-    return _closed_handles_nb(a)
+    return _closed_handles_nb(a, float(min_rise))
 
 
 @numba.njit(cache=True)
@@ -122,7 +154,7 @@ def _max_across(src, dst, work, R, S, W):
 
 
 @numba.njit(cache=True)
-def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight,
+def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight, min_rise,
               o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
     """Every closed handle over every row of every rotated heightmap."""
     n_ang = n_rows.size
@@ -137,8 +169,10 @@ def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight
         wmax = max(wmax, n_cols[a])
     line = np.empty(wmax, np.float32)
     stack = np.empty(wmax, np.int64)
+    cover = np.empty(wmax, np.float32)
     p0 = np.empty(wmax, np.int64)
     p1 = np.empty(wmax, np.int64)
+    pm = np.empty(wmax, np.float32)
     offc = np.empty(wmax + 1, np.int64)
     kt = T // 2
     n = 0
@@ -165,11 +199,14 @@ def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight
             offc[0] = 0
             for s in range(S):
                 offc[s + 1] = offc[s] + (1 if line[s] >= OFF_MAP else 0)
-            k = _line_pairs(line[:S], stack, p0, p1, 0)
+            k = _line_pairs(line[:S], stack, cover, p0, p1, pm, 0)
             for q in range(k):
                 s0 = p0[q]
                 s1 = p1[q]
                 if s1 - s0 > max_span:
+                    continue
+                hc = max(line[s0], line[s1])
+                if pm[q] - hc < min_rise:
                     continue
                 if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
                     continue
@@ -232,7 +269,8 @@ class HandleFinder:
         dr = (np.asarray(r, dtype=np.float64) - 0.5 * (R - 1)) * cell
         return self.centre[0] + ds * c - dr * sn, self.centre[1] + ds * sn + dr * c
 
-    def __call__(self, hm, unknown=None, *, min_weight: float = 0.0) -> Handles:
+    def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
+                 min_rise: float = 0.0) -> Handles:
         """Closed handles of hm (ny, nx) m; see ``find_handles``."""
         g = self.grid
         hm = np.asarray(hm)
@@ -252,7 +290,7 @@ class HandleFinder:
         gm = self.gripper
         n = _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
                       gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
-                      o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
+                      np.float32(min_rise), o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
         ang = o_ang[:n]
         R, S = self._rows[ang], self._cols[ang]
         theta = self.angles[ang]
@@ -284,22 +322,37 @@ def _finder(grid: Grid, gripper: GripperModel, n_angles: int) -> HandleFinder:
     return HandleFinder(grid, gripper, n_angles)
 
 
+MIN_RISE = 0.010
+"""Default minimum rise (m) of a closed handle's interior above its higher
+contact: on an Xtion-like noisy belt, 3 x 3 median-filtered, noise bumps
+rise <= ~10 mm (99.9 % under 8.5 mm); see docs/perception-geometry.md."""
+
+
 def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
-                 unknown=None, min_weight: float = 0.0) -> Handles:
-    """All closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
+                 unknown=None, min_weight: float = 0.0,
+                 min_rise: float = MIN_RISE) -> Handles:
+    """Closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
 
     Per handle: x, y = midpoint of the contacts (gantry m); z = max(h[s0],
     h[s1]); angle = closing direction from +x in [0, pi); opening = gap
     between the fingers' inner faces, (s1 - s0 - thickness_cells) * cell, at
     most max_opening; extra = 0; weight = [h(s0+1) - h(s0)] + [h(s1-1) - h(s1)]
     (m, > 0). With ``unknown`` (ny, nx) bool, handles centred on an unknown
-    cell (the grasped material was never seen) are dropped. Handles lighter
-    than ``min_weight`` (m) are dropped inside the search: on a noisy
-    heightmap most closed handles are sensor-noise bumps of ~mm weight, and a
-    few mm here cuts their number (and the time) several-fold. The finder's
-    resampling tables are cached per (grid, gripper, n_angles).
+    cell (the grasped material was never seen) are dropped.
+
+    Inside the search, after the plain definition, a handle is kept only if
+    material rises between the fingers: its interior max(h[s0+1 .. s1-1])
+    stands at least ``min_rise`` (m) above z (0 = every closed handle), and
+    its weight is at least ``min_weight`` (m). On a noisy heightmap almost
+    every closed handle is a noise ripple of a few mm; denoise it first
+    (``zenpickd.perception.denoise.median3``, as the planner does). The
+    finder's resampling tables are cached per (grid, gripper, n_angles).
     """
-    return _finder(grid, gripper, n_angles)(hm, unknown, min_weight=min_weight)
+    if not min_rise >= 0 or not min_weight >= 0:
+        raise ValueError(f"min_rise and min_weight must be >= 0 m, got {min_rise}, "
+                         f"{min_weight}")
+    return _finder(grid, gripper, n_angles)(hm, unknown, min_weight=min_weight,
+                                            min_rise=min_rise)
 
 
 def sample_handles(handles: Handles, n: int = 200,

@@ -101,7 +101,7 @@ def _column_f(depth, a, b, z, depth_tol, noise_coeff):
 
 @numba.njit(cache=True)
 def _fill_unsampled(depth, cell_a, b, count, top, unknown, max_height, depth_tol,
-                    noise_coeff, n_iter):
+                    noise_coeff, n_iter, scan_dz):
     ny, nx = count.shape
     for i in range(ny):
         for j in range(nx):
@@ -112,13 +112,27 @@ def _fill_unsampled(depth, cell_a, b, count, top, unknown, max_height, depth_tol
             if f_lo < 0.0:                       # the belt point itself is seen free
                 top[i, j] = 0.0
                 continue
-            f_hi, t_hi = _column_f(depth, a, b, max_height, depth_tol, noise_coeff)
-            if f_hi >= 0.0:                      # hidden (or out of view) to the top
+            # the first free point up the column, in steps of scan_dz: the
+            # column's top may be out of view (pixels there read nothing), so
+            # the top alone cannot tell a hidden column from a seen one
+            lo = 0.0
+            hi = -1.0
+            z = 0.0
+            while z < max_height:
+                z = min(z + scan_dz, max_height)
+                f, t = _column_f(depth, a, b, z, depth_tol, noise_coeff)
+                if f < 0.0:
+                    hi = z
+                    f_hi = f
+                    t_hi = t
+                    break
+                lo = z
+                f_lo = f
+                t_lo = t
+            if hi < 0.0:                         # hidden (or out of view) to the top
                 top[i, j] = max_height
                 unknown[i, j] = True
                 continue
-            lo = 0.0
-            hi = max_height
             for _ in range(n_iter):
                 mid = 0.5 * (lo + hi)
                 f, t = _column_f(depth, a, b, mid, depth_tol, noise_coeff)
@@ -146,7 +160,8 @@ class HeightmapProjector:
 
     def __init__(self, calib: ProjectiveCalibration, grid: Grid, image_shape: tuple[int, int],
                  *, max_height: float = 0.6, depth_tol: float = 0.005,
-                 noise_coeff: float = 1.4e-3, n_iter: int = 10) -> None:
+                 noise_coeff: float = 1.4e-3, n_iter: int = 10,
+                 scan_dz: float = 0.02) -> None:
         if len(image_shape) != 2 or min(image_shape) < 1:
             raise ValueError(f"image_shape must be (H, W), got {image_shape}")
         if not max_height > 0:
@@ -155,6 +170,9 @@ class HeightmapProjector:
         self.image_shape = (int(image_shape[0]), int(image_shape[1]))
         self.max_height = float(max_height)
         self.depth_tol, self.noise_coeff, self.n_iter = float(depth_tol), float(noise_coeff), n_iter
+        if not scan_dz > 0:
+            raise ValueError(f"scan_dz must be > 0 m, got {scan_dz}")
+        self.scan_dz = float(scan_dz)
         H, W = self.image_shape
         M = calib.matrix
         v, u = np.mgrid[0:H, 0:W]
@@ -189,7 +207,7 @@ class HeightmapProjector:
         _project_points(d, self._p0, self._c, g.x0, g.y0, g.cell, g.ny, g.nx,
                         self.max_height, top, count)
         _fill_unsampled(d, self._cell_a, self._b, count, top, unknown, self.max_height,
-                        self.depth_tol, self.noise_coeff, self.n_iter)
+                        self.depth_tol, self.noise_coeff, self.n_iter, self.scan_dz)
         return top, unknown
 
 

@@ -78,12 +78,18 @@ class Planner:
     heightmap grid; gripper: ``zenpickd.gripper.GripperModel``; feature_cfg:
     the features (its finger_thickness is replaced by the gripper's);
     n_sample: stage-1 sample size; n_angles: closing directions searched;
-    low, p_low: the choice's low-score rule.
+    low, p_low: the choice's low-score rule; denoise: search the handles
+    (and check their extra openings) on the 3 x 3 median of the heightmap
+    (features still see the heightmap itself); min_rise, min_weight: the
+    handle filter of ``find_handles`` (m).
     """
 
     def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
                  n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
-                 p_low: float = 0.05) -> None:
+                 p_low: float = 0.05, denoise: bool = True, min_rise: float | None = None,
+                 min_weight: float = 0.0) -> None:
+        from zenpickd.perception.handles import MIN_RISE
+
         if not isinstance(grid, Grid):
             raise TypeError(f"grid must be a Grid, got {type(grid).__name__}")
         if n_sample < 1 or n_angles < 1:
@@ -94,6 +100,12 @@ class Planner:
         self.calib, self.grid, self.gripper = calib, grid, gripper
         self.n_sample, self.n_angles = int(n_sample), int(n_angles)
         self.low, self.p_low = float(low), float(p_low)
+        self.denoise = bool(denoise)
+        self.min_rise = MIN_RISE if min_rise is None else float(min_rise)
+        self.min_weight = float(min_weight)
+        if not self.min_rise >= 0 or not self.min_weight >= 0:
+            raise ValueError(f"min_rise and min_weight must be >= 0 m, got {self.min_rise}, "
+                             f"{self.min_weight}")
         self._projector = None
 
     @property
@@ -132,6 +144,7 @@ class Planner:
     def plan_heightmap(self, hm, unknown, model=None, rng: np.random.Generator | None = None,
                        *, all_handles: bool = False) -> Plan:
         """Like ``plan`` from a heightmap (ny, nx) m and its unknown mask (or None)."""
+        from zenpickd.perception.denoise import median3
         from zenpickd.perception.handles import (
             expand_extra_openings,
             find_handles,
@@ -155,13 +168,15 @@ class Planner:
             timings[name] = now - t
             t = now
 
-        found = find_handles(hm, self.grid, self.gripper, n_angles=self.n_angles,
-                             unknown=unknown)
+        hs = median3(hm) if self.denoise else hm
+        found = find_handles(hs, self.grid, self.gripper, n_angles=self.n_angles,
+                             unknown=unknown, min_rise=self.min_rise,
+                             min_weight=self.min_weight)
         lap("handles")
         if all_handles:
-            return self._plan_all(hm, unknown, found, model, rng, timings, t_start)
+            return self._plan_all(hm, hs, unknown, found, model, rng, timings, t_start)
         base = sample_handles(found, self.n_sample, rng)
-        cands = expand_extra_openings(base, hm, self.grid, self.gripper)
+        cands = expand_extra_openings(base, hs, self.grid, self.gripper)
         lap("sample")
         feats, slices = compute_features(hm, unknown, self.grid, cands, self.feature_cfg)
         lap("features")
@@ -176,7 +191,8 @@ class Planner:
     #: Candidates featurized at a time when scoring every closed handle.
     ALL_CHUNK = 2048
 
-    def _plan_all(self, hm, unknown, found: Handles, model, rng, timings, t_start) -> Plan:
+    def _plan_all(self, hm, hs, unknown, found: Handles, model, rng, timings,
+                  t_start) -> Plan:
         """Every closed handle with its extra openings, in chunks of ALL_CHUNK.
 
         To bound memory only the scores of all candidates are kept; the
@@ -190,7 +206,7 @@ class Planner:
         step = max(1, self.ALL_CHUNK // max(1, len(self.gripper.extra_openings)))
         for i0 in range(0, len(found), step):
             c = expand_extra_openings(found.take(np.arange(i0, min(len(found), i0 + step))),
-                                      hm, self.grid, self.gripper)
+                                      hs, self.grid, self.gripper)
             parts.append(c)
             a = time.perf_counter()
             f, _ = compute_features(hm, unknown, self.grid, c, self.feature_cfg)

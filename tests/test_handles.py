@@ -165,3 +165,89 @@ def test_pile_handles_are_inside_and_sane():
     unknown[:, :150] = True
     Hk = find_handles(hm, GRID, GRIPPER, unknown=unknown)
     assert 0 < len(Hk) < len(H) and np.all(Hk.x > 0.745)
+
+
+# --- the rise filter: material must rise between the fingers ---------------
+
+
+def rise_filtered_brute_force(h, min_rise):
+    h = np.asarray(h, float)
+    pairs = brute_force(h)
+    keep = [(i, j) for i, j in pairs if h[i + 1:j].max() - max(h[i], h[j]) >= min_rise]
+    return np.asarray(keep, dtype=np.int64).reshape(-1, 2)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.integers(0, 6), min_size=0, max_size=40), st.integers(0, 5))
+def test_rise_filter_equals_brute_force_plus_filter(h, r):
+    np.testing.assert_array_equal(closed_handles_on_line(np.asarray(h, float), min_rise=r),
+                                  rise_filtered_brute_force(h, r))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0, 1, allow_nan=False, width=32), min_size=0, max_size=60),
+       st.floats(0, 0.5))
+def test_rise_filter_equals_brute_force_floats(h, r):
+    np.testing.assert_array_equal(closed_handles_on_line(np.asarray(h, float), min_rise=r),
+                                  rise_filtered_brute_force(h, r))
+
+
+def test_rise_filter_zero_is_the_plain_definition():
+    h = np.random.default_rng(0).random(200)
+    np.testing.assert_array_equal(closed_handles_on_line(h, min_rise=0.0), brute_force(h))
+
+
+def _noisy_heightmap(boxes, seed):
+    from synthetic import oblique_camera, render_boxes
+
+    from zenpickd.perception.heightmap import HeightmapProjector
+
+    cam = oblique_camera()
+    depth = render_boxes(boxes, cam, noise_rng=np.random.default_rng(seed))
+    return HeightmapProjector(cam.calibration(), GRID, cam.shape)(depth)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_flat_noisy_belt_has_almost_no_handles_but_a_box_on_it_has(seed):
+    from zenpickd.perception.denoise import median3
+
+    hm, unk = _noisy_heightmap([], seed)
+    plain = find_handles(hm, GRID, GRIPPER, unknown=unk, min_rise=0.0)
+    assert len(plain) > 100_000                  # every noise ripple closes a handle
+    flat = find_handles(median3(hm), GRID, GRIPPER, unknown=unk)
+    assert len(flat) <= 20
+    box = Box(0.75, 0.50, lx=0.10, ly=0.20, h=0.10)
+    hb, ub = _noisy_heightmap([box], seed)
+    H = find_handles(median3(hb), GRID, GRIPPER, unknown=ub)
+    assert len(H) > 2000
+    # they grasp the box or its shadow (unknown cells at their maximum
+    # possible height, ~9 cm behind the box, away from the camera at y < 0)
+    on_box = ((np.abs(H.x - 0.75) < 0.05 + 0.04) & (H.y > 0.4 - 0.04)
+              & (H.y < 0.6 + 0.09 + 0.04))
+    assert on_box.mean() > 0.95
+    a0 = np.isclose(H.angle, 0.0)
+    # the box is 10 cm along x; noisy edge points spill a cell or two beyond its faces
+    assert 0.09 <= np.median(H.opening[a0]) <= 0.13
+    assert np.all(H.z < 0.1)
+
+
+def test_median3_equals_scipy():
+    from scipy import ndimage
+
+    from zenpickd.perception.denoise import median3
+
+    a = np.random.default_rng(3).random((37, 23)).astype(np.float32)
+    np.testing.assert_array_equal(median3(a), ndimage.median_filter(a, 3, mode="nearest"))
+
+
+def test_merge_rows_keeps_one_per_run_of_the_same_grasp():
+    box = Box(0.75, 0.50, lx=0.10, ly=0.20, h=0.10)
+    hm = true_heightmap([box], GRID)
+    H = find_handles(hm, GRID, GRIPPER, n_angles=2)
+    M = find_handles(hm, GRID, GRIPPER, n_angles=2, merge_rows=True)
+    # noise-free box: one grasp per angle, at the box's centre line
+    for a, w in ((0.0, 0.10), (np.pi / 2, 0.20)):
+        m = np.isclose(M.angle, a)
+        assert m.sum() == 1 and np.isclose(M.opening[m][0], w)
+        assert np.isclose(M.x[m][0], 0.75, atol=0.003) and np.isclose(M.y[m][0], 0.5, atol=0.003)
+    assert len(H) > 30 * len(M)

@@ -124,14 +124,16 @@ def feature_length(cfg: FeatureConfig = FeatureConfig()) -> int:
 
 @numba.njit(cache=True)
 def _sample_strips(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
-                   out_h, out_u, out_hc, out_uc):  # pragma: no cover - compiled
+                   row_lo, row_hi, out_h, out_u, out_hc, out_uc):  # pragma: no cover - compiled
     """Bilinear heights and nearest-cell unknown flags on rotated strips.
 
     hm (ny, nx) float64, unknown (ny, nx) uint8; strip s centred at
     (cx[s], cy[s]), rows along (ca[s], sa[s]), columns along (-sa[s], ca[s]).
     Writes out_h (S, n_rows, n_cols) float64 and out_u (same) uint8, and
     their means over column blocks of d (the last column repeated to fill),
-    out_hc / out_uc (S, n_rows, ceil(n_cols / d)) float64.
+    out_hc / out_uc (S, n_rows, ceil(n_cols / d)) float64. Only rows
+    row_lo[s] <= r < row_hi[s] of strip s are written (those its
+    candidates' slices use).
     """
     ny, nx = hm.shape
     rc = 0.5 * (n_rows - 1)
@@ -142,7 +144,7 @@ def _sample_strips(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pi
     for s in range(cx.shape[0]):
         dj = -sa[s] * step            # cell-index change per slice column
         di = ca[s] * step
-        for r in range(n_rows):
+        for r in range(row_lo[s], row_hi[s]):
             along = (r - rc) * pixel
             fj0 = (cx[s] + along * ca[s] - x0) / cell - 0.5 - kc * dj
             fi0 = (cy[s] + along * sa[s] - y0) / cell - 0.5 - kc * di
@@ -264,10 +266,15 @@ def _strips(hm, unknown, grid: Grid, handles: Handles, cfg: FeatureConfig) -> _S
     w = cfg.small_shape[1]
     heights_c = np.empty((len(base), n_rows, w))
     flags_c = np.empty((len(base), n_rows, w))
+    # per strip only the rows its candidates' windows reach
+    o_max = np.zeros(len(base), np.int64)
+    np.maximum.at(o_max, strip, offset)
+    row_lo = margin - o_max
+    row_hi = margin + o_max + cfg.slice_rows
     _sample_strips(hm, unk, grid.x0, grid.y0, grid.cell,
                    np.ascontiguousarray(base[:, 0]), np.ascontiguousarray(base[:, 1]),
                    np.cos(base[:, 2]), np.sin(base[:, 2]),
-                   n_rows, cfg.slice_cols, cfg.pixel, cfg.downsample,
+                   n_rows, cfg.slice_cols, cfg.pixel, cfg.downsample, row_lo, row_hi,
                    heights, flags, heights_c, flags_c)
     return _Strips(heights, flags, heights_c, flags_c, strip, offset, margin, handles.z.copy())
 

@@ -154,74 +154,98 @@ def _max_across(src, dst, work, R, S, W):
 
 
 @numba.njit(cache=True)
-def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight, min_rise,
-              o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
-    """Every closed handle over every row of every rotated heightmap."""
-    n_ang = n_rows.size
-    big = 0
-    for a in range(n_ang):
-        big = max(big, n_rows[a] * n_cols[a])
-    img = np.empty(big, np.float32)
-    tmp = np.empty(big, np.float32)
-    tmp2 = np.empty(big, np.float32)
-    wmax = 0
-    for a in range(n_ang):
-        wmax = max(wmax, n_cols[a])
-    line = np.empty(wmax, np.float32)
-    stack = np.empty(wmax, np.int64)
-    cover = np.empty(wmax, np.float32)
-    p0 = np.empty(wmax, np.int64)
-    p1 = np.empty(wmax, np.int64)
-    pm = np.empty(wmax, np.float32)
-    offc = np.empty(wmax + 1, np.int64)
+def _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight,
+                min_rise, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
+    """Closed handles over every row of rotated heightmap a, written from
+    offsets[a] on (at most one pair per cell); returns their number."""
+    R = n_rows[a]
+    S = n_cols[a]
+    base = offsets[a]
+    img = np.empty(R * S, np.float32)
+    tmp = np.empty(R * S, np.float32)
+    tmp2 = np.empty(R * S, np.float32)
+    line = np.empty(S, np.float32)
+    stack = np.empty(S, np.int64)
+    cover = np.empty(S, np.float32)
+    p0 = np.empty(S, np.int64)
+    p1 = np.empty(S, np.int64)
+    pm = np.empty(S, np.float32)
+    offc = np.empty(S + 1, np.int64)
     kt = T // 2
-    n = 0
-    for a in range(n_ang):
-        R = n_rows[a]
-        S = n_cols[a]
-        base = offsets[a]
-        for k in range(R * S):
-            img[k] = hm_flat[idx[base + k]]
-        # max over the finger width (across the line: along rows)
-        _max_across(img, tmp, tmp2, R, S, Wc)
-        for r in range(R):
-            # max over the finger thickness (along the line)
-            for s in range(S):
-                if s - kt < 0 or s + kt > S - 1:
-                    line[s] = OFF_MAP
-                    continue
-                m = tmp[r * S + s - kt]
-                for ss in range(s - kt + 1, s + kt + 1):
-                    v = tmp[r * S + ss]
-                    if v > m:
-                        m = v
-                line[s] = m
-            offc[0] = 0
-            for s in range(S):
-                offc[s + 1] = offc[s] + (1 if line[s] >= OFF_MAP else 0)
-            k = _line_pairs(line[:S], stack, cover, p0, p1, pm, 0)
-            for q in range(k):
-                s0 = p0[q]
-                s1 = p1[q]
-                if s1 - s0 > max_span:
-                    continue
-                hc = max(line[s0], line[s1])
-                if pm[q] - hc < min_rise:
-                    continue
-                if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
-                    continue
-                wgt = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
-                if wgt < min_weight:
-                    continue
-                o_ang[n] = a
-                o_row[n] = r
-                o_s0[n] = s0
-                o_s1[n] = s1
-                o_h0[n] = line[s0]
-                o_h1[n] = line[s1]
-                o_w[n] = wgt
-                n += 1
-    return n
+    for k in range(R * S):
+        img[k] = hm_flat[idx[base + k]]
+    # max over the finger width (across the line: along rows)
+    _max_across(img, tmp, tmp2, R, S, Wc)
+    n = base
+    for r in range(R):
+        # max over the finger thickness (along the line)
+        for s in range(S):
+            if s - kt < 0 or s + kt > S - 1:
+                line[s] = OFF_MAP
+                continue
+            m = tmp[r * S + s - kt]
+            for ss in range(s - kt + 1, s + kt + 1):
+                v = tmp[r * S + ss]
+                if v > m:
+                    m = v
+            line[s] = m
+        offc[0] = 0
+        for s in range(S):
+            offc[s + 1] = offc[s] + (1 if line[s] >= OFF_MAP else 0)
+        k = _line_pairs(line, stack, cover, p0, p1, pm, 0)
+        for q in range(k):
+            s0 = p0[q]
+            s1 = p1[q]
+            if s1 - s0 > max_span:
+                continue
+            hc = max(line[s0], line[s1])
+            if pm[q] - hc < min_rise:
+                continue
+            if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
+                continue
+            wgt = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
+            if wgt < min_weight:
+                continue
+            o_row[n] = r
+            o_s0[n] = s0
+            o_s1[n] = s1
+            o_h0[n] = line[s0]
+            o_h1[n] = line[s1]
+            o_w[n] = wgt
+            n += 1
+    return n - base
+
+
+@numba.njit(cache=True)
+def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight, min_rise,
+              o_row, o_s0, o_s1, o_h0, o_h1, o_w, counts):
+    """Every closed handle of every rotated heightmap: angle a's handles are
+    o_*[offsets[a] : offsets[a] + counts[a]]. Serial on purpose: numba's
+    parallel loops gained nothing on the shared 2-core machine (40 vs 44 ms)
+    and its default threading layer must not be entered from two threads."""
+    for a in range(n_rows.size):
+        counts[a] = _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span,
+                                min_weight, min_rise, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
+
+
+def merge_row_runs(ang, row, s0, s1, z, dz: float) -> np.ndarray:
+    """Indices (sorted) of one handle per run of near-identical handles.
+
+    A run: handles of one angle with the same contacts s0, s1 on consecutive
+    rows r, r + 1, ... whose heights z step by at most ``dz`` (m) row to row,
+    i.e. the same grasp shifted sideways by a cell (5 mm). The middle row of
+    each run is kept. All arguments (N,) except dz.
+    """
+    order = np.lexsort((row, s1, s0, ang))
+    a, r, p, q = ang[order], row[order], s0[order], s1[order]
+    zz = np.asarray(z, dtype=np.float64)[order]
+    same = np.ones(order.size, bool)
+    same[1:] = ((a[1:] == a[:-1]) & (p[1:] == p[:-1]) & (q[1:] == q[:-1])
+                & (r[1:] == r[:-1] + 1) & (np.abs(zz[1:] - zz[:-1]) <= dz))
+    same[0] = False
+    start = np.flatnonzero(~same)
+    end = np.append(start[1:], order.size)
+    return np.sort(order[(start + end - 1) // 2])
 
 
 class HandleFinder:
@@ -270,7 +294,8 @@ class HandleFinder:
         return self.centre[0] + ds * c - dr * sn, self.centre[1] + ds * sn + dr * c
 
     def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
-                 min_rise: float = 0.0) -> Handles:
+                 min_rise: float = 0.0, merge_rows: bool = False,
+                 merge_dz: float = 0.005) -> Handles:
         """Closed handles of hm (ny, nx) m; see ``find_handles``."""
         g = self.grid
         hm = np.asarray(hm)
@@ -280,18 +305,28 @@ class HandleFinder:
         flat[:-1] = np.nan_to_num(hm.astype(np.float32, copy=False).ravel(), nan=OFF_MAP)
         flat[-1] = OFF_MAP
         cap = self._cap
-        o_ang = np.empty(cap, np.int64)
         o_row = np.empty(cap, np.int64)
         o_s0 = np.empty(cap, np.int64)
         o_s1 = np.empty(cap, np.int64)
         o_h0 = np.empty(cap, np.float32)
         o_h1 = np.empty(cap, np.float32)
         o_w = np.empty(cap, np.float32)
+        counts = np.zeros(self.n_angles, np.int64)
         gm = self.gripper
-        n = _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
-                      gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
-                      np.float32(min_rise), o_ang, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
-        ang = o_ang[:n]
+        _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
+                  gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
+                  np.float32(min_rise), o_row, o_s0, o_s1, o_h0, o_h1, o_w, counts)
+        keep = np.concatenate([np.arange(o, o + c) for o, c in zip(self._offsets, counts)])
+        n = keep.size
+        o_ang = np.repeat(np.arange(self.n_angles), counts)
+        o_row, o_s0, o_s1 = o_row[keep], o_s0[keep], o_s1[keep]
+        o_h0, o_h1, o_w = o_h0[keep], o_h1[keep], o_w[keep]
+        if merge_rows and n:
+            keep = merge_row_runs(o_ang, o_row, o_s0, o_s1, np.maximum(o_h0, o_h1), merge_dz)
+            n = keep.size
+            o_ang, o_row, o_s0, o_s1 = o_ang[keep], o_row[keep], o_s0[keep], o_s1[keep]
+            o_h0, o_h1, o_w = o_h0[keep], o_h1[keep], o_w[keep]
+        ang = o_ang
         R, S = self._rows[ang], self._cols[ang]
         theta = self.angles[ang]
         c, sn = np.cos(theta), np.sin(theta)
@@ -330,7 +365,8 @@ rise <= ~10 mm (99.9 % under 8.5 mm); see docs/perception-geometry.md."""
 
 def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
                  unknown=None, min_weight: float = 0.0,
-                 min_rise: float = MIN_RISE) -> Handles:
+                 min_rise: float = MIN_RISE, merge_rows: bool = False,
+                 merge_dz: float = 0.005) -> Handles:
     """Closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
 
     Per handle: x, y = midpoint of the contacts (gantry m); z = max(h[s0],
@@ -345,14 +381,20 @@ def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
     stands at least ``min_rise`` (m) above z (0 = every closed handle), and
     its weight is at least ``min_weight`` (m). On a noisy heightmap almost
     every closed handle is a noise ripple of a few mm; denoise it first
-    (``zenpickd.perception.denoise.median3``, as the planner does). The
-    finder's resampling tables are cached per (grid, gripper, n_angles).
+    (``zenpickd.perception.denoise.median3``, as the planner does).
+
+    ``merge_rows``: keep one handle (the middle) per run of handles of one
+    angle with the same contacts on neighbouring lines whose heights differ
+    by <= ``merge_dz`` m from line to line (``merge_row_runs``): the same
+    grasp shifted sideways 5 mm at a time. The finder's resampling tables
+    are cached per (grid, gripper, n_angles).
     """
     if not min_rise >= 0 or not min_weight >= 0:
         raise ValueError(f"min_rise and min_weight must be >= 0 m, got {min_rise}, "
                          f"{min_weight}")
     return _finder(grid, gripper, n_angles)(hm, unknown, min_weight=min_weight,
-                                            min_rise=min_rise)
+                                            min_rise=min_rise, merge_rows=merge_rows,
+                                            merge_dz=merge_dz)
 
 
 def sample_handles(handles: Handles, n: int = 200,

@@ -171,7 +171,7 @@ class Planner:
         hs = median3(hm) if self.denoise else hm
         found = find_handles(hs, self.grid, self.gripper, n_angles=self.n_angles,
                              unknown=unknown, min_rise=self.min_rise,
-                             min_weight=self.min_weight)
+                             min_weight=self.min_weight, merge_rows=all_handles)
         lap("handles")
         if all_handles:
             return self._plan_all(hm, hs, unknown, found, model, rng, timings, t_start)

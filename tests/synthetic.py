@@ -237,3 +237,56 @@ def random_pile(rng: np.random.Generator, n: int, grid: Grid, *, margin: float =
             yaw=float(rng.uniform(0, np.pi)),
         ))
     return out
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere: centre (x, y, z) and radius r, metres."""
+
+    x: float
+    y: float
+    z: float
+    r: float
+
+    def front_depth(self, camera: SyntheticCamera) -> float:
+        """Depth z' (m) of the surface point nearest the camera on the ray
+        through the centre."""
+        c = np.array([self.x, self.y, self.z])
+        zc = camera.project(c[None])[0, 2]
+        return float(zc * (1.0 - self.r / np.linalg.norm(c - camera.centre)))
+
+
+def _sphere_hits(s: Sphere, origin: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Ray parameter t of the first hit with sphere ``s`` (inf where missed), (N,)."""
+    oc = origin - np.array([s.x, s.y, s.z])
+    a = np.einsum("ij,ij->i", d, d)
+    b = d @ oc
+    disc = b * b - a * (oc @ oc - s.r * s.r)
+    with np.errstate(invalid="ignore"):
+        t = (-b - np.sqrt(disc)) / a
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def render_scene(
+    boxes,
+    spheres,
+    camera: SyntheticCamera,
+    noise_rng: np.random.Generator | None = None,
+    *,
+    sigma_coeff: float = 1.4e-3,
+    quantum: float = 0.001,
+) -> np.ndarray:
+    """Depth image (H, W) float32 (m) of ``boxes`` and ``spheres`` on the belt,
+    0 = no hit; noise as in ``render_boxes`` (no dropout)."""
+    d = camera.rays()
+    t = cast(boxes, camera.centre, d)
+    for s in spheres:
+        t = np.minimum(t, _sphere_hits(s, camera.centre, d))
+    depth = np.where(np.isfinite(t), t, 0.0).reshape(camera.shape)
+    if noise_rng is not None:
+        valid = depth > 0
+        depth = depth + noise_rng.normal(0.0, 1.0, depth.shape) * sigma_coeff * depth ** 2
+        if quantum > 0:
+            depth = np.round(depth / quantum) * quantum
+        depth = np.where(valid, depth, 0.0)
+    return depth.astype(np.float32)

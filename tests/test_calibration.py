@@ -6,12 +6,13 @@ import json
 
 import numpy as np
 import pytest
-from synthetic import Box, oblique_camera, observe_points, render_boxes
+from synthetic import Box, Sphere, oblique_camera, observe_points, render_boxes, render_scene
 
 from zenpickd.calibration import (
     CalibrationError,
     GripperCalibration,
     ProjectiveCalibration,
+    detect_sphere,
     detect_tip,
     fit_gripper_opening,
     fit_projective,
@@ -131,6 +132,58 @@ def test_detect_tip_without_gripper_refuses():
     img[300:305, 300:305] -= 0.2          # 5 x 5 px speck, below min_pixels
     with pytest.raises(CalibrationError, match="pixels, need >= 30"):
         detect_tip(img, bg, min_pixels=30)
+
+
+def _sphere_scene(x, y, z, rng, finger_width=0.01):
+    """The calibration sphere (r = 25 mm) hanging 5 mm below a square rod (its
+    clip, or the fingers' narrow tip) ``finger_width`` m wide."""
+    r = 0.025
+    s = Sphere(x, y, z, r)
+    finger = Box(x, y, finger_width, finger_width, 0.8, z0=z + r + 0.005)
+    bg = render_boxes([], CAM, noise_rng=rng)
+    img = render_scene([finger], [s], CAM, noise_rng=rng)
+    return img, bg, s
+
+
+SPHERE_POSITIONS = [(0.3, 0.2, 0.05), (0.75, 0.5, 0.2), (1.3, 0.9, 0.35), (1.0, 0.1, 0.4)]
+
+
+def _sphere_errors(pos, rng):
+    img, bg, s = _sphere_scene(*pos, rng)
+    u, v, z = detect_sphere(img, bg, radius=s.r)
+    truth = CAM.project(np.array([[s.x, s.y, s.z]]))[0]
+    return np.hypot(u - truth[0], v - truth[1]), abs(z - s.front_depth(CAM))
+
+
+@pytest.mark.parametrize("pos", SPHERE_POSITIONS)
+def test_detect_sphere_finds_centre_projection_and_front_surface(pos):
+    px, dz = _sphere_errors(pos, None)            # noise-free render
+    assert px < 0.5 and dz < 0.002
+
+
+def test_detect_sphere_under_xtion_noise():
+    # per-pixel noise sigma = 1.4e-3 z'^2 (~5 mm here) on a disc of ~150 px:
+    # single frames scatter by a few tenths of a pixel; on average well inside
+    e = np.array([_sphere_errors(pos, np.random.default_rng(seed))
+                  for seed in (7, 8) for pos in SPHERE_POSITIONS])
+    assert e[:, 0].mean() < 0.5 and e[:, 0].max() < 1.0
+    assert e[:, 1].mean() < 0.001 and e[:, 1].max() < 0.002
+
+
+def test_detect_sphere_ignores_a_wide_finger_and_refuses_a_cut_sphere():
+    # a finger 1.2 sphere radii wide right above it hides part of the upper rim:
+    # the robust rim fit still puts the centre within a pixel
+    img, bg, s = _sphere_scene(0.75, 0.5, 0.2, None, finger_width=0.03)
+    u, v, _ = detect_sphere(img, bg, radius=s.r)
+    truth = CAM.project(np.array([[s.x, s.y, s.z]]))[0]
+    assert np.hypot(u - truth[0], v - truth[1]) < 1.0
+    # the sphere half out of the image at the left edge
+    x_edge = CAM.backproject(np.array([[0.0, truth[1], truth[2]]]))[0, 0]
+    img, bg, s = _sphere_scene(x_edge, 0.5, 0.2, None)
+    with pytest.raises(CalibrationError, match="image border"):
+        detect_sphere(img, bg, radius=s.r)
+    with pytest.raises(CalibrationError, match="no foreground"):
+        detect_sphere(bg, bg, radius=0.025)
 
 
 def test_gripper_opening_fit():

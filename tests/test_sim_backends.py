@@ -16,6 +16,7 @@ from drivers.gantry.base import Pose
 from drivers.gantry.sim import SimGantry
 from drivers.gripper.sim import SimGripper
 from drivers.plc.sim import SimPlc
+from drivers.sim.config import CameraConfig, WorldConfig
 from drivers.sim.lockstep import SimClock
 from drivers.sim.waste import ObjectMix, Part, WasteSpec
 from drivers.sim.world import World
@@ -104,40 +105,85 @@ def test_pick_of_isolated_box_succeeds_and_empty_belt_fails_by_sensor():
     asyncio.run(main())
 
 
-def _calibrate(n, frames):
+def _calibrate(n, frames, seed=0, max_rms=0.005):
+    """Run the calibration in the sim; returns (fit, RMS m against the true map
+    over the working volume, belt level to 0.4 m, on points off the grid)."""
     from zenpickd.calibrate import run_calibration
-    w = World(seed=0, objects=EMPTY)
+    from zenpickd.calibration import ProjectiveCalibration
+    w = World(seed=seed, objects=EMPTY)
 
     async def main():
         cam, g, gr, plc = await _devices(w)
-        return await run_calibration(cam, g, gr, plc, SimClock(w), n=n, frames=frames,
-                                     max_rms=0.05)
+        calib = await run_calibration(cam, g, gr, plc, SimClock(w), n=n, frames=frames,
+                                      max_rms=max_rms)
+        assert w.calibration_sphere is None          # taken off at the end
+        return calib
     calib = asyncio.run(main())
+    true = ProjectiveCalibration(w.true_projective_matrix(), 0.0, 0.0)
     rng = np.random.default_rng(0)
-    P = np.column_stack([rng.uniform(0.1, 1.4, 300), rng.uniform(0.1, 0.9, 300),
-                         rng.uniform(0.0, 0.35, 300)])
-    T = np.linalg.inv(w.camera_pose)
-    K = w.camera_intrinsics
-    pc = (T[:3, :3] @ P.T + T[:3, 3:4]).T
-    uvz = np.column_stack([K.fx * pc[:, 0] / pc[:, 2] + K.cx, K.fy * pc[:, 1] / pc[:, 2] + K.cy,
-                           pc[:, 2]])
-    err = np.linalg.norm(calib.apply(uvz) - P, axis=1)
+    P = rng.uniform([0.1, 0.1, 0.0], [1.4, 0.9, 0.4], (400, 3))
+    err = np.linalg.norm(calib.apply(true.inverse(P)) - P, axis=1)
     return calib, float(np.sqrt(np.mean(err ** 2)))
 
 
 def test_calibration_procedure_runs_end_to_end(tmp_path):
-    calib, rms_true = _calibrate(24, 1)
+    calib, rms_true = _calibrate(24, 1, max_rms=0.05)
     assert calib.n_points >= 12
-    assert rms_true < 0.05          # the procedure finds the map to a few cm (see docs/sim.md)
+    assert rms_true < 0.005
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="tip detection sees the finger's camera-facing side, a few cm off "
-                          "the tip; the 2 mm target needs a tip marker or an offset model "
-                          "(docs/sim.md)", strict=False)
 def test_calibration_reproduces_true_map_within_2mm():
-    _, rms_true = _calibrate(60, 2)
+    calib, rms_true = _calibrate(60, 2)
+    assert calib.n_points == 60 and calib.rms < 0.005
     assert rms_true < 0.002
+
+
+def test_true_map_matches_the_renderer_to_a_tenth_of_a_pixel():
+    """Back-projected noise-free belt pixels lie on z = 0 and those of a box's
+    side face on its plane: the ground-truth map is in the renderer's own
+    pixel convention (half a pixel off would be ~1.7 mm here)."""
+    from zenpickd.calibration import ProjectiveCalibration
+    cfg = WorldConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, quantum=1e-6))
+    w = World(cfg, seed=0, objects=EMPTY)
+    box = WasteSpec("brick", [Part("box", half_extents=(0.1, 0.3, 0.15))], 1.0, 0.7,
+                    (0.2, 0.6, 0.3))
+    w.add_object(box, (0.2, 0.5, 0.15))
+    true = ProjectiveCalibration(w.true_projective_matrix(), 0.0, 0.0)
+    depth, _ = w.render_depth()
+    v, u = np.nonzero(depth > 0)
+    P = true.apply(np.column_stack([u, v, depth[v, u]]))
+    belt = (P[:, 1] > 0.05) & (P[:, 1] < 0.95) & ((P[:, 0] < 0.05) | (P[:, 0] > 0.35))
+    assert np.abs(np.mean(P[belt, 2])) < 1e-4
+    wall = ((np.abs(P[:, 0] - 0.3) < 0.01) & (P[:, 2] > 0.02) & (P[:, 2] < 0.28)
+            & (np.abs(P[:, 1] - 0.5) < 0.25))
+    assert wall.sum() > 500 and np.abs(np.median(P[wall, 0]) - 0.3) < 3e-4
+
+
+def test_calibration_sphere_is_visual_only_and_follows_the_gripper():
+    w = World(seed=0, objects=EMPTY)
+    box = WasteSpec("brick", [Part("box", half_extents=(0.05, 0.05, 0.025))], 0.3, 0.7,
+                    (0.1, 0.1, 0.05))
+    b = w.add_object(box, (0.75, 0.5, 0.025))
+    w.step(0.3)
+    before = np.array(w.object_pose(b)[0])
+
+    async def main():
+        _, g, gr, _ = await _devices(w)
+        await g.home()
+        await gr.mount_calibration_sphere(0.025, 0.03)
+        # the sphere's centre 1 cm above the belt: it reaches well into the box
+        await g.move_to(Pose(0.75, 0.5, 0.04, 0.0))
+        await SimClock(w).sleep(0.5)
+        centre, r = w.calibration_sphere
+        assert centre == pytest.approx((0.75, 0.5, 0.01), abs=1e-9) and r == 0.025
+        body = w._calib_sphere[0]
+        assert w._pb.getCollisionShapeData(body, -1) == ()
+        assert not w._pb.getContactPoints(bodyA=body)
+        await gr.unmount_calibration_sphere()
+        assert w.calibration_sphere is None
+    asyncio.run(main())
+    assert np.linalg.norm(np.array(w.object_pose(b)[0]) - before) < 1e-3
 
 
 def test_stage1_loop_quick_runs_end_to_end():

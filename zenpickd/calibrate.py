@@ -1,9 +1,11 @@
 """The calibration procedure, end to end through the driver interfaces.
 
 Clear the belt, take a background frame with the gripper out of the way,
-move the closed gripper over a 3-D grid of positions, detect the tip in each
-frame, fit the projective map (u, v, 1/z') -> (x, y, z) and save it
-atomically. Works on the real cell and on the sim backends alike.
+move the calibration sphere (of known radius, on the closed fingers) over a
+3-D grid of positions, detect it in each frame, fit the projective map
+(u, v, 1/z') -> (x, y, z) from the sphere centres, refine the centres along
+their rays and save the map atomically. Works on the real cell and on the
+sim backends alike.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from drivers.plc.base import Plc
 from zenpickd.calibration import (
     CalibrationError,
     ProjectiveCalibration,
-    detect_tip,
+    detect_sphere,
     fit_projective,
     grid_positions,
 )
@@ -59,50 +61,121 @@ async def clear_belt(camera: Camera, plc: Plc, clock: Clock, *, speed: float = 0
         await plc.belt_halt()
 
 
+def sphere_centres(calib: ProjectiveCalibration, surface: np.ndarray,
+                   radius: float) -> np.ndarray:
+    """Camera readings of the sphere's centre from those of its front surface.
+
+    surface: (N, 3) rows (u px, v px, z' m) from ``detect_sphere``. Maps each
+    surface point to gantry with ``calib``, moves it ``radius`` m further along
+    the ray from the camera centre, and projects back: (N, 3) rows (u, v, z')
+    (u, v unchanged: the centre lies on the same ray).
+    """
+    P = calib.apply(surface)
+    ray = P - calib.camera_centre()
+    C = P + radius * ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    return calib.inverse(C)
+
+
+def fit_sphere_positions(surface, centres, radius: float, *, refine: int = 2,
+                         max_rms: float = 0.005) -> ProjectiveCalibration:
+    """Fit the map from sphere detections: surface (N, 3) camera readings of the
+    front surface, centres (N, 3) gantry sphere centres (m).
+
+    First fit with z'_centre ~ z'_surface + radius (exact on the optical axis),
+    then ``refine`` times: place each centre ``radius`` behind its surface point
+    along the ray through the current map's camera centre and refit. Only the
+    last fit is held to ``max_rms``.
+    """
+    surface = np.asarray(surface, dtype=float)
+    cam = surface + np.array([0.0, 0.0, radius])
+    loose = max(max_rms, 0.05)
+    calib = fit_projective(cam, centres, max_rms=loose if refine else max_rms)
+    for i in range(refine):
+        cam = sphere_centres(calib, surface, radius)
+        calib = fit_projective(cam, centres, max_rms=max_rms if i == refine - 1 else loose)
+    return calib
+
+
 async def run_calibration(
     camera: Camera, gantry: Gantry, gripper: Gripper, plc: Plc, clock: Clock, *,
     n: int = 60, out_path=None, park: Pose | None = None,
     x_range=(0.15, 1.35), y_range=(0.1, 0.9), z_range=(0.05, 0.35),
     clear: bool = True, settle: float = 0.3, frames: int = 2, max_rms: float = 0.005,
+    radius: float = 0.025, offset: float | None = None, refine: int = 2,
+    min_clearance: float = 0.01,
 ) -> ProjectiveCalibration:
-    """Calibrate camera to gantry; returns the fit and saves it to ``out_path``.
+    """Calibrate camera to gantry with the calibration sphere; returns the fit
+    and saves it to ``out_path``.
 
-    park: where the gripper waits for the background frame (default: the
-    pose the gantry homes to, which must be outside the working area).
-    frames: tip detections averaged per position; max_rms: the largest
-    accepted RMS fit residual (m). Raises CalibrationError
-    when too few tips are found or the fit is poor.
+    The sphere (``radius`` m) hangs on the closed fingers, its centre
+    ``offset`` m (default radius + 5 mm) below the closed tips. x/y/z_range:
+    the grid of sphere-centre positions (m, gantry frame); the sphere's bottom
+    must stay ``min_clearance`` m above the belt. A gripper with
+    ``mount_calibration_sphere`` (the sim) gets the sphere mounted here and
+    taken off at the end; on a real cell the operator clips it on first.
+    park: where the gripper waits for the background frame (default: the pose
+    the gantry homes to, which must be outside the working area). frames:
+    detections averaged per position; refine: ray refinements of the sphere
+    centres (see ``fit_sphere_positions``); max_rms: the largest accepted RMS
+    fit residual (m). Raises CalibrationError when the sphere is found at too
+    few positions or the fit is poor; ValueError for a bad grid.
     """
+    offset = radius + 0.005 if offset is None else float(offset)
+    if not radius > 0 or offset < radius:
+        raise ValueError(f"sphere radius must be > 0 and offset >= radius, got radius {radius} "
+                         f"m, offset {offset} m")
+    if z_range[0] - radius < min_clearance:
+        raise ValueError(
+            f"lowest sphere centre z {z_range[0]} m leaves its bottom "
+            f"{z_range[0] - radius:.3f} m above the belt, need >= {min_clearance} m"
+        )
     if not gantry.homed:
         await gantry.home()
     park = park or await gantry.pose()
     await gripper.set_opening(0.0)
-    if clear:
-        await clear_belt(camera, plc, clock)
-    await gantry.move_to(park)
-    await clock.sleep(settle)
-    background = (await camera.capture()).depth
-    targets = grid_positions(n, x_range, y_range, z_range)
-    cam_pts, gan_pts = [], []
-    for x, y, z in targets:
-        await gantry.move_to(Pose(float(x), float(y), float(z), 0.0))
+    mount = getattr(gripper, "mount_calibration_sphere", None)
+    if mount is not None:
+        await mount(radius, offset)
+    else:
+        log.info("calibration sphere must be mounted on the closed fingers by the operator",
+                 radius_m=radius, offset_m=offset)
+    try:
+        if clear:
+            await clear_belt(camera, plc, clock)
+        await gantry.move_to(park)
         await clock.sleep(settle)
-        await plc.heartbeat()
-        seen = []
-        for _ in range(frames):
-            try:
-                seen.append(detect_tip((await camera.capture()).depth, background))
-            except CalibrationError as e:
-                log.warning("tip not found", x=float(x), y=float(y), z=float(z), why=str(e))
-        if seen:
-            reached = await gantry.pose()
-            cam_pts.append(np.mean(seen, axis=0))
-            gan_pts.append((reached.x, reached.y, reached.z))
-    await gantry.move_to(park)
-    if len(cam_pts) < max(8, n // 2):
-        raise CalibrationError(f"tip found at only {len(cam_pts)} of {n} positions")
-    calib = fit_projective(np.array(cam_pts), np.array(gan_pts), max_rms=max_rms)
-    log.info("calibrated", positions=len(cam_pts), rms_m=calib.rms, max_m=calib.max_residual)
+        background = (await camera.capture()).depth
+        targets = grid_positions(n, x_range, y_range, z_range)
+        surf, centres = [], []
+        for i, (x, y, z) in enumerate(targets):
+            await gantry.move_to(Pose(float(x), float(y), float(z + offset), 0.0))
+            await clock.sleep(settle)
+            await plc.heartbeat()
+            seen = []
+            for _ in range(frames):
+                try:
+                    seen.append(detect_sphere((await camera.capture()).depth, background,
+                                              radius=radius))
+                except CalibrationError as e:
+                    log.warning("sphere not found", x=float(x), y=float(y), z=float(z),
+                                why=str(e))
+            if seen:
+                reached = await gantry.pose()
+                surf.append(np.mean(seen, axis=0))
+                centres.append((reached.x, reached.y, reached.z - offset))
+            if (i + 1) % 10 == 0 or i + 1 == len(targets):
+                log.info("calibration progress", visited=i + 1, of=len(targets),
+                         found=len(surf))
+        await gantry.move_to(park)
+    finally:
+        unmount = getattr(gripper, "unmount_calibration_sphere", None)
+        if unmount is not None:
+            await unmount()
+    if len(surf) < max(8, n // 2):
+        raise CalibrationError(f"sphere found at only {len(surf)} of {n} positions")
+    calib = fit_sphere_positions(np.array(surf), np.array(centres), radius, refine=refine,
+                                 max_rms=max_rms)
+    log.info("calibrated", positions=len(surf), rms_m=calib.rms, max_m=calib.max_residual)
     if out_path is not None:
         calib.save(out_path)
     return calib

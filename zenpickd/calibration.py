@@ -345,6 +345,53 @@ def _fit_plane_inv_depth(background: np.ndarray, stride: int = 4) -> np.ndarray:
     return coef
 
 
+def _foreground(depth, background, min_diff: float, noise_coeff: float,
+                far_background: bool = False):
+    """Foreground blobs of a depth image against the empty-belt background.
+
+    Returns (depth (H, W), labels (H, W) int, blob sizes (n,), height proxy
+    (H, W): metres above the belt plane along the ray, scaled by the median belt
+    depth over the camera-to-belt distance; NaN off the foreground). With
+    ``far_background``, pixels where the background is invalid (out of range)
+    count as background at infinity. See ``detect_tip``.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    b = np.asarray(background, dtype=np.float64)
+    if d.ndim != 2 or d.shape != b.shape:
+        raise CalibrationError(
+            f"depth and background must be (H, W) of the same shape, got {d.shape}, {b.shape}"
+        )
+    dv = np.isfinite(d) & (d > 0)
+    bv = np.isfinite(b) & (b > 0)
+    # 3 x 3 medians tame per-pixel noise; an opening drops specks and thin
+    # bridges that far-field noise would otherwise attach to the gripper's blob
+    dm = ndimage.median_filter(np.where(dv, d, 0.0), size=3, mode="nearest")
+    bm = ndimage.median_filter(np.where(bv, b, 0.0), size=3, mode="nearest")
+    closer = dm < bm - min_diff - 3.0 * noise_coeff * bm * bm
+    behind = ((bm <= 0) | closer) if far_background else (bv & closer)
+    fg = dv & (dm > 0) & behind
+    fg = ndimage.binary_opening(fg, structure=np.ones((3, 3), bool))
+    labels, n = ndimage.label(fg)
+    if n == 0:
+        raise CalibrationError(
+            f"no foreground: no pixel is closer than the background by > {min_diff} m "
+            "plus 3 sigma of depth noise"
+        )
+    sizes = np.bincount(labels.ravel())[1:]
+    a, bb, c = _fit_plane_inv_depth(np.where(bv, b, 0.0))
+    vv, uu = np.nonzero(fg)
+    # robust depth per pixel: median over its 3 x 3 neighbourhood (on the blob's
+    # rim at most 3 of 9 neighbours are belt, so the median stays on the blob)
+    zs = dm[vv, uu]
+    z_plane = 1.0 / (a * uu + bb * vv + c)
+    # perpendicular distance to the belt plane = dist * (1 - z'/z'_plane); the
+    # plane's distance from the camera is unknown without intrinsics, so scale by
+    # the median plane depth to get a band in roughly metres
+    above = np.full(d.shape, np.nan)
+    above[vv, uu] = (1.0 - zs / z_plane) * float(np.median(z_plane))
+    return d, labels, sizes, above
+
+
 def detect_tip(
     depth,
     background,
@@ -368,47 +415,127 @@ def detect_tip(
     (m, along the ray) of the nearest one, with their median depth.
     Raises CalibrationError when no blob is found.
     """
-    d = np.asarray(depth, dtype=np.float64)
-    b = np.asarray(background, dtype=np.float64)
-    if d.ndim != 2 or d.shape != b.shape:
-        raise CalibrationError(
-            f"depth and background must be (H, W) of the same shape, got {d.shape}, {b.shape}"
-        )
-    dv = np.isfinite(d) & (d > 0)
-    bv = np.isfinite(b) & (b > 0)
-    # 3 x 3 medians tame per-pixel noise; an opening drops specks and thin
-    # bridges that far-field noise would otherwise attach to the gripper's blob
-    dm = ndimage.median_filter(np.where(dv, d, 0.0), size=3, mode="nearest")
-    bm = ndimage.median_filter(np.where(bv, b, 0.0), size=3, mode="nearest")
-    fg = dv & bv & (dm > 0) & (dm < bm - min_diff - 3.0 * noise_coeff * bm * bm)
-    fg = ndimage.binary_opening(fg, structure=np.ones((3, 3), bool))
-    labels, n = ndimage.label(fg)
-    if n == 0:
-        raise CalibrationError(
-            f"no foreground: no pixel is closer than the background by > {min_diff} m "
-            "plus 3 sigma of depth noise"
-        )
-    sizes = np.bincount(labels.ravel())[1:]
+    d, labels, sizes, above_img = _foreground(depth, background, min_diff, noise_coeff)
     k = int(np.argmax(sizes)) + 1
     if sizes[k - 1] < min_pixels:
         raise CalibrationError(
             f"largest foreground blob has {int(sizes[k - 1])} pixels, need >= {min_pixels}"
         )
-    a, bb, c = _fit_plane_inv_depth(np.where(bv, b, 0.0))
     vv, uu = np.nonzero(labels == k)
     z = d[vv, uu]
-    # robust depth per pixel: median over its 3 x 3 neighbourhood (on the blob's
-    # rim at most 3 of 9 neighbours are belt, so the median stays on the blob)
-    zs = dm[vv, uu]
-    z_plane = 1.0 / (a * uu + bb * vv + c)
-    # perpendicular distance to the belt plane = dist * (1 - z'/z'_plane); the
-    # plane's distance from the camera is unknown without intrinsics, so scale by
-    # the median plane depth to get a band in roughly metres
-    above = (1.0 - zs / z_plane) * float(np.median(z_plane))
+    above = above_img[vv, uu]
     near = above <= above.min() + tip_band
     u_tip = float(np.mean(uu[near]))
     v_tip = float(np.mean(vv[near]))
     return u_tip, v_tip, float(np.median(z[near]))
+
+
+def _disc(radius: float) -> np.ndarray:
+    """Boolean structuring element: the pixels within ``radius`` px of the centre."""
+    n = int(np.floor(radius))
+    y, x = np.mgrid[-n:n + 1, -n:n + 1]
+    return x * x + y * y <= radius * radius + 1e-9
+
+
+def _fit_rim(disc: np.ndarray, iterations: int = 3, tol: float = 1.0):
+    """Circle through the rim pixels of a disc mask, robust to bumps: (u, v, rho) px.
+
+    Algebraic (Kasa) least squares on the rim pixels' centres, then refits on
+    those within ``tol`` px of the circle, so a finger part still attached to
+    the disc (outside the circle) drops out. rho = fitted radius + 0.5 px (rim
+    pixel centres lie half a pixel inside the silhouette).
+    """
+    rim = disc & ~ndimage.binary_erosion(disc)
+    v, u = np.nonzero(rim)
+    keep = np.ones(u.size, bool)
+    for _ in range(iterations):
+        A = np.column_stack([u[keep], v[keep], np.ones(np.count_nonzero(keep))]).astype(float)
+        rhs = (u[keep] ** 2 + v[keep] ** 2).astype(float)
+        (p, q, c), *_ = np.linalg.lstsq(A, rhs, rcond=None)
+        uc, vc = 0.5 * p, 0.5 * q
+        R = float(np.sqrt(max(c + uc * uc + vc * vc, 0.0)))
+        keep = np.abs(np.hypot(u - uc, v - vc) - R) <= tol
+        if np.count_nonzero(keep) < 6:
+            raise CalibrationError("the sphere's rim is not round: fewer than 6 rim pixels fit")
+    return float(uc), float(vc), R + 0.5
+
+
+def detect_sphere(
+    depth,
+    background,
+    *,
+    radius: float = 0.025,
+    band: float = 3.0,
+    core: float = 0.6,
+    min_diff: float = 0.02,
+    min_pixels: int = 20,
+    min_sphere_pixels: int = 12,
+    noise_coeff: float = 1.4e-3,
+) -> tuple[float, float, float]:
+    """Find the calibration sphere hanging below the closed gripper.
+
+    depth, background: (H, W) metres along the optical axis, 0 or NaN = invalid.
+    radius: the sphere's radius (m). Returns (u px, v px, z' m): (u, v) the
+    projection of the sphere's centre, z' the depth of its front surface on
+    the ray through the centre (the centre itself lies ~``radius`` further
+    along that ray; ``sphere_centre_depth`` converts once a map is known).
+
+    The foreground blob is found as in ``detect_tip``. The sphere is the lowest
+    part of the blob: its pixels within ``band`` radii (height proxy of
+    ``detect_tip``) of the lowest one, holes filled, then opened with a disc of
+    0.7 x the largest inscribed radius, which removes finger parts narrower
+    than the sphere; the component holding the widest point is the sphere's
+    disc. (u, v) = its centroid; the disc radius rho (px) follows from its area
+    (pi rho^2). The depth is the median over the pixels within ``core`` x rho
+    of the centroid, each corrected for the sphere's curvature (a pixel at
+    lateral offset a = radius * dist / rho sees the surface
+    radius - sqrt(radius^2 - a^2) further back). Raises CalibrationError when
+    there is no blob, the disc is too small or it touches the image border
+    (the sphere not fully in view).
+    """
+    if not (np.isfinite(radius) and radius > 0):
+        raise CalibrationError(f"sphere radius must be > 0 m, got {radius}")
+    d, labels, sizes, above = _foreground(depth, background, min_diff, noise_coeff,
+                                          far_background=True)
+    # the sphere hangs below the fingers, possibly as a blob of its own
+    big = np.flatnonzero(sizes >= min_pixels) + 1
+    if big.size == 0:
+        raise CalibrationError(
+            f"largest foreground blob has {int(sizes.max())} pixels, need >= {min_pixels}"
+        )
+    on = np.isin(labels, big)
+    lowest = float(np.min(above[on]))
+    cand = on & (above <= lowest + band * radius)
+    if cand[0].any() or cand[-1].any() or cand[:, 0].any() or cand[:, -1].any():
+        raise CalibrationError("the sphere touches the image border: not fully in view")
+    cand = ndimage.binary_fill_holes(cand)
+    edt = ndimage.distance_transform_edt(cand)
+    inscribed = float(edt.max())
+    if inscribed < 1.5:
+        raise CalibrationError(
+            f"lowest part of the blob is only {inscribed:.1f} px wide: no sphere of "
+            f"radius {radius} m in view"
+        )
+    opened = ndimage.binary_opening(cand, structure=_disc(0.7 * inscribed))
+    lab, n = ndimage.label(opened)
+    peak = np.unravel_index(int(np.argmax(np.where(opened, edt, 0.0))), d.shape)
+    if n == 0 or lab[peak] == 0:
+        raise CalibrationError("the sphere's disc vanished in the opening: blob too irregular")
+    disc = lab == lab[peak]
+    sv, su = np.nonzero(disc)
+    if sv.size < min_sphere_pixels:
+        raise CalibrationError(
+            f"sphere disc has {sv.size} pixels, need >= {min_sphere_pixels}"
+        )
+    uc, vc, rho = _fit_rim(disc)
+    dist = np.hypot(su - uc, sv - vc)
+    zc = d[sv, su]
+    inner = (dist <= core * rho) & np.isfinite(zc) & (zc > 0)
+    if np.count_nonzero(inner) < 3:
+        raise CalibrationError("fewer than 3 valid depth pixels on the sphere's centre")
+    a = np.minimum(radius * dist[inner] / rho, radius)
+    z_front = zc[inner] - (radius - np.sqrt(radius * radius - a * a))
+    return uc, vc, float(np.median(z_front))
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,15 @@ class SimGripper(Gripper):
             raise DeviceLost(self.name, "not connected (call connect() first)")
         return self.world.gripper_opening()
 
+    async def mount_calibration_sphere(self, radius: float, offset: float) -> None:
+        """Clip the calibration sphere (``radius`` m, centre ``offset`` m below the
+        closed tips) on the simulated fingers; visual only (see World)."""
+        self.world.mount_calibration_sphere(radius, offset)
+
+    async def unmount_calibration_sphere(self) -> None:
+        """Take the calibration sphere off (no-op when none is mounted)."""
+        self.world.unmount_calibration_sphere()
+
     def health(self) -> Health:
         if not self._connected:
             return Health(HealthState.OFFLINE, "not connected")

@@ -123,6 +123,9 @@ def _hull_triangles(v: np.ndarray) -> list[int]:
 class World:
     """The simulated cell. See the module docstring; the facade is the contract."""
 
+    # (body, radius m, offset m) of the mounted calibration sphere, or None
+    _calib_sphere: tuple[int, float, float] | None = None
+
     def __init__(self, config: WorldConfig | None = None, seed: int = 0,
                  objects: ObjectMix | None = None) -> None:
         self.config = cfg = config or WorldConfig()
@@ -246,8 +249,12 @@ class World:
         pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, f, eye
         self.camera_pose = pose
         fy = 0.5 * cc.height / math.tan(math.radians(cc.fov_v_deg) / 2)
+        # principal point in the renderer's own pixel convention (measured: with
+        # the textbook (W - 1) / 2, (H - 1) / 2 back-projected belt and wall
+        # pixels land 0.5 px off, ~1.7 mm at 2 m; the tiny renderer samples pixel
+        # corners, image rows flipped)
         self.camera_intrinsics = Intrinsics(cc.width, cc.height, fy, fy,
-                                            0.5 * cc.width - 0.5, 0.5 * cc.height - 0.5)
+                                            0.5 * cc.width, 0.5 * cc.height - 1.0)
         self._near, self._far = 0.3 * cc.min_range, cc.max_range * 1.2
         self._view = self._pb.computeViewMatrix(tuple(eye), tuple(tgt), tuple(-down))
         self._proj = self._pb.computeProjectionMatrixFOV(cc.fov_v_deg, cc.width / cc.height,
@@ -420,6 +427,8 @@ class World:
         self.gantry.step(h)
         v_now = np.array([self.gantry.velocity()[a] for a in ("x", "y", "z")])
         self._acc = (v_now - v_prev) / h
+        if self._calib_sphere is not None:
+            self._place_calibration_sphere()
         # finger valve: the commanded opening ramps to the target
         dw = self.gripper_target - self._w_cmd
         step = cfg.gripper.speed * h
@@ -471,6 +480,50 @@ class World:
         with self.lock:
             mx = self.config.gripper.geometry.max_opening
             self.gripper_target = float(min(max(target_m, 0.0), mx))
+
+    # ------------------------------------------------------------------ calibration sphere
+    def mount_calibration_sphere(self, radius: float = 0.025, offset: float = 0.03) -> None:
+        """Clip a calibration sphere of ``radius`` m on the closed fingers, its
+        centre ``offset`` m straight below the closed tips (gantry (x, y, z -
+        offset)). Visual only: no collision shape, so it pushes nothing and
+        only the camera sees it. It follows the gantry every sub-step.
+        Mounting again replaces the sphere."""
+        if not (math.isfinite(radius) and 0.0 < radius <= 0.1):
+            raise ValueError(f"calibration sphere radius must be in (0, 0.1] m, got {radius}")
+        if not (math.isfinite(offset) and offset >= radius):
+            raise ValueError(f"calibration sphere offset must be >= its radius {radius} m "
+                             f"(below the tips), got {offset}")
+        with self.lock:
+            self.unmount_calibration_sphere()
+            pb = self._pb
+            vs = pb.createVisualShape(p.GEOM_SPHERE, radius=radius,
+                                      rgbaColor=(0.9, 0.5, 0.1, 1.0))
+            body = pb.createMultiBody(0.0, -1, vs, (0.0, 0.0, _PARK_Z))
+            self._calib_sphere = (body, float(radius), float(offset))
+            self._place_calibration_sphere()
+
+    def unmount_calibration_sphere(self) -> None:
+        """Remove the calibration sphere (no-op when none is mounted)."""
+        with self.lock:
+            if self._calib_sphere is not None:
+                self._pb.removeBody(self._calib_sphere[0])
+                self._calib_sphere = None
+
+    @property
+    def calibration_sphere(self) -> tuple[tuple[float, float, float], float] | None:
+        """((x, y, z) centre in gantry metres, radius m) of the mounted sphere, or None."""
+        with self.lock:
+            if self._calib_sphere is None:
+                return None
+            c, _ = self._gripper_frame()
+            centre = (float(c[0]), float(c[1]), float(c[2] - self._calib_sphere[2]))
+            return centre, self._calib_sphere[1]
+
+    def _place_calibration_sphere(self) -> None:
+        body, _, offset = self._calib_sphere
+        c, _ = self._gripper_frame()
+        self._pb.resetBasePositionAndOrientation(
+            body, (float(c[0]), float(c[1]), float(c[2] - offset)), (0.0, 0.0, 0.0, 1.0))
 
     def _opening_true(self) -> float:
         pb = self._pb

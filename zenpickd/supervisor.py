@@ -155,6 +155,12 @@ class Supervisor:
 
     async def _bring_up(self) -> None:
         cfg = self.cfg
+        # Import the heavy modules (sklearn, skops, numba kernels) before any
+        # driver runs: an import holds the event loop for seconds, and a
+        # drive whose host heartbeat stalls that long quick-stops.
+        import zenpickd.calibrate
+        import zenpickd.learning.model
+        import zenpickd.perception.pipeline  # noqa: F401
         self.devices = await asyncio.get_running_loop().run_in_executor(
             None, build_devices, cfg)
         for name, dev in self.devices.items():
@@ -164,6 +170,7 @@ class Supervisor:
         await self.devices.plc.belt_halt()
         self._spawn(self._heartbeat(), "plc_heartbeat")
         self._load_models()
+        await asyncio.get_running_loop().run_in_executor(None, self.models.refresh)
         self._start_trainer()
         await self._load_calibration()
         if self.calibration is None and cfg.cell.autostart:
@@ -189,7 +196,23 @@ class Supervisor:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 5.0)
 
-    def _build_planner(self) -> None:
+    async def _build_planner(self) -> None:
+        """Build the planner off the event loop and warm it up on a blank frame:
+        the first call compiles the numba kernels (seconds), which must not
+        stall driver heartbeats on the loop nor the first pick."""
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(self._perception_pool, self._make_planner)
+        shape = (480, 640)
+        intr = getattr(self.devices.camera, "intrinsics", None)
+        if intr is not None and getattr(intr, "height", None):
+            shape = (intr.height, intr.width)
+        blank = np.zeros(shape, np.float32)
+        t0 = time.perf_counter()
+        await loop.run_in_executor(self._perception_pool, self.planner.plan, blank, None,
+                                   np.random.default_rng(0))
+        log.info("planner_ready", warmup_s=round(time.perf_counter() - t0, 3))
+
+    def _make_planner(self) -> None:
         from zenpickd.gripper import GripperModel
         from zenpickd.perception.features import FeatureConfig
         from zenpickd.perception.grid import Grid
@@ -227,7 +250,7 @@ class Supervisor:
         except (CalibrationError, ValueError, OSError) as err:
             log.error("calibration_unusable", path=str(path), error=str(err))
             return
-        self._build_planner()
+        await self._build_planner()
         log.info("calibration_loaded", path=str(path), rms_m=self.calibration.rms)
 
     def _load_models(self) -> None:
@@ -241,7 +264,6 @@ class Supervisor:
         fl = feature_length(FeatureConfig(use_unknown=self.cfg.picking.use_unknown))
         self.feature_length = fl
         self.models = ModelWatcher(self.cfg.models_dir, FEATURE_SCHEMA_VERSION, fl)
-        self.models.refresh()
         if self.picker is not None:
             self.picker.model_slot = self.models
 
@@ -600,7 +622,7 @@ class Supervisor:
         cal = await run_calibration(d.camera, d.gantry, d.gripper, d.plc, d.clock, n=points,
                                     out_path=self.cfg.calibration_path)
         self.calibration = cal
-        self._build_planner()
+        await self._build_planner()
         log.info("calibrated", rms_m=cal.rms, max_residual_m=cal.max_residual)
         return cal
 

@@ -98,6 +98,7 @@ class Canopen402Gantry(Gantry):
                  limits: MotionLimits | None = None, host_node_id: int = 0x7F,
                  sdo_timeout: float = 0.3, sdo_retries: int = 2, lost_max: float = 0.15,
                  host_heartbeat: float = 0.05, deadman: float = 0.2,
+                 drive_heartbeat: float | None = None,
                  home_order: tuple[tuple[str, ...], ...] = (("z",), ("x", "y", "yaw")),
                  name: str = "gantry", eds: str | None = None,
                  bus_options: dict | None = None) -> None:
@@ -116,6 +117,7 @@ class Canopen402Gantry(Gantry):
         self.host_node_id = host_node_id
         self.sdo_timeout, self.sdo_retries = sdo_timeout, sdo_retries
         self.lost_max, self.host_heartbeat, self.deadman = lost_max, host_heartbeat, deadman
+        self.drive_heartbeat = drive_heartbeat  # s; None: keep the drive's 0x1017
         self.home_order = home_order
         self.eds = eds or str(AXIS_EDS)
         self.network: canopen.Network | None = None
@@ -335,6 +337,8 @@ class Canopen402Gantry(Gantry):
         if rx != cia402.RPDO1_MAP or tx != cia402.TPDO1_MAP:
             raise DeviceRefused(a.device, "PDO mapping differs from the EDS defaults: RPDO1 "
                                 f"{[hex(v) for v in rx]}, TPDO1 {[hex(v) for v in tx]}")
+        if self.drive_heartbeat is not None:  # configure the drive's producer time
+            await self._write(a, 0x1017, round(self.drive_heartbeat * 1e3))
         a.hb_period = max(0.001, await self._read(a, 0x1017) / 1e3)
         await self._write(a, 0x1016, (self.host_node_id << 16) | round(self.deadman * 1e3), 1)
         await self._write(a, 0x6060, cia402.MODE_PROFILE_POSITION)

@@ -361,6 +361,9 @@ class World:
         pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
         pb.resetBasePositionAndOrientation(o.body, pos, orn)
         pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+        # a parked body sleeps; giving it its mass back does not wake it, and
+        # a sleeping body would hang in the air upstream forever
+        pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
         o.where, o.parked_until = "upstream", None
         o.returned += 1
 

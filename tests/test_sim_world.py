@@ -145,10 +145,16 @@ def test_merry_go_round_returns_thrown_objects_upstream():
     b = w.add_object(_box(), (np.mean(ch.x), np.mean(ch.y), 0.2))
     w.step(1.0)
     assert w.ground_truth()[b]["where"] == "in_chute" and w.chute_count == 1
-    w.step(2.5)
+    w.step(2.5)  # the line is halted: the merry-go-round delivers nothing
+    assert w.ground_truth()[b]["returned"] == 0
+    w.set_belt_speed(0.2)
+    w.step(0.5)
     gt = w.ground_truth()[b]
     assert gt["returned"] == 1 and gt["where"] == "upstream"
-    assert w.object_pose(b)[0][0] < w.config.belt.work_x0
+    x0 = w.object_pose(b)[0][0]
+    assert x0 < w.config.belt.work_x0
+    w.step(3.0)  # and it rides the belt (a returned body must not stay asleep)
+    assert w.object_pose(b)[0][0] > x0 + 0.3
 
 
 def test_estop_stops_belt_and_gantry():

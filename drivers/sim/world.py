@@ -673,7 +673,11 @@ class World:
         tip, _ = self._gripper_frame()
         for o in self._objs.values():
             if o.where in _PARKED:
-                if o.parked_until is not None and self.t >= o.parked_until:
+                # the merry-go-round is part of the line: it delivers only
+                # while the belt runs (a halted line, e.g. for calibration,
+                # stays clear)
+                if (o.parked_until is not None and self.t >= o.parked_until
+                        and self._belt_speed > 0):
                     self._return(o)
                 continue
             if o.where == "held":

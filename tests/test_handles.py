@@ -110,8 +110,8 @@ def test_sampling_prefers_heavy_handles_and_is_seeded():
     w = np.where(np.arange(n) < 10, 1.0, 1e-3)
     hs = Handles(x=np.arange(n), y=np.zeros(n), z=np.zeros(n), angle=np.zeros(n),
                  opening=np.full(n, 0.1), extra=np.zeros(n), weight=w)
-    s1 = sample_handles(hs, 20, np.random.default_rng(3))
-    s2 = sample_handles(hs, 20, np.random.default_rng(3))
+    s1 = sample_handles(hs, 20, np.random.default_rng(3), weight_cap=None)
+    s2 = sample_handles(hs, 20, np.random.default_rng(3), weight_cap=None)
     np.testing.assert_array_equal(s1.x, s2.x)
     assert len(np.unique(s1.x)) == 20                     # without replacement
     assert np.count_nonzero(s1.x < 10) >= 8               # the 10 heavy ones dominate
@@ -251,3 +251,17 @@ def test_merge_rows_keeps_one_per_run_of_the_same_grasp():
         assert m.sum() == 1 and np.isclose(M.opening[m][0], w)
         assert np.isclose(M.x[m][0], 0.75, atol=0.003) and np.isclose(M.y[m][0], 0.5, atol=0.003)
     assert len(H) > 30 * len(M)
+
+
+def test_sampling_caps_shadow_cliff_weights():
+    """A contact beside an unknown cell (0.6 m max-possible height) must not
+    outweigh real edges: capped, 10 cliffs among 990 edges get ~1 % of draws."""
+    n = 1000
+    w = np.where(np.arange(n) < 10, 1.2, 0.10)
+    hs = Handles(x=np.arange(n), y=np.zeros(n), z=np.zeros(n), angle=np.zeros(n),
+                 opening=np.full(n, 0.1), extra=np.zeros(n), weight=w)
+    capped = sample_handles(hs, 200, np.random.default_rng(0))
+    plain = sample_handles(hs, 200, np.random.default_rng(0), weight_cap=None)
+    assert np.count_nonzero(capped.x < 10) <= 6
+    assert np.count_nonzero(plain.x < 10) >= 7
+    assert capped.weight.max() == pytest.approx(1.2)   # handles keep their weights

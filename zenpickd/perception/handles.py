@@ -397,17 +397,28 @@ def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
                                             merge_dz=merge_dz)
 
 
+WEIGHT_CAP = 0.10
+"""Sampling weights are capped here (m): an unknown cell carries its maximum
+possible height (up to 0.6 m), so a contact beside a shadow gets a "slope"
+ten times a real object's edge and would dominate the sample."""
+
+
 def sample_handles(handles: Handles, n: int = 200,
-                   rng: np.random.Generator | None = None) -> Handles:
+                   rng: np.random.Generator | None = None, *,
+                   weight_cap: float | None = WEIGHT_CAP) -> Handles:
     """``n`` distinct handles drawn without replacement, probability by weight.
 
     Successive draws with probability proportional to weight among those
     not yet drawn (Efraimidis-Spirakis keys log(U)/w, O(N)). With fewer than
-    ``n`` handles of positive weight, all of them are returned.
+    ``n`` handles of positive weight, all of them are returned. The weight
+    used for drawing is ``min(weight, weight_cap)`` (None: uncapped); the
+    handles keep their own weights.
     """
     if rng is None:
         raise ValueError("sample_handles needs a seeded numpy Generator (rng=...)")
     w = np.asarray(handles.weight, dtype=np.float64)
+    if weight_cap is not None:
+        w = np.minimum(w, weight_cap)
     pos = np.flatnonzero(w > 0)
     if pos.size <= n:
         return handles.take(pos)

@@ -30,3 +30,15 @@ def test_watchdog_interval_is_half_the_period(monkeypatch):
     assert watchdog_interval() == 5.0
     monkeypatch.setenv("WATCHDOG_PID", "1")  # meant for another process
     assert watchdog_interval() is None
+
+
+def test_a_reader_that_never_reads_does_not_block_the_sender(tmp_path):
+    path = tmp_path / "full.sock"
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(str(path))
+    try:
+        n = Notifier(str(path))
+        sent = [n.watchdog() for _ in range(5000)]  # far more than the buffer holds
+    finally:
+        rx.close()
+    assert sent[0] is True and sent[-1] is False

@@ -28,9 +28,11 @@ class Notifier:
             return False
         if self._sock is None:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            # never block the event loop on a reader that does not read
+            self._sock.setblocking(False)
         try:
             self._sock.sendto("\n".join(fields).encode(), self.address)
-        except OSError:
+        except OSError:  # full (EAGAIN), gone, refused: the daemon goes on
             return False
         return True
 

@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -12,8 +12,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+PICKS ?= 300
+
+# The main job: the daemon learns to pick in the pybullet world (config/sim.toml),
+# from no knowledge, faster than real time; state and the learning curve in var/sim/.
 run: $(STAMP)
-	$(PY) tools/show_handles.py --out docs/img/handles.png
+	rm -f var/sim/attempts.sqlite* && rm -rf var/sim/models
+	$(PY) -m zenpickd --config config/sim.toml --picks $(PICKS) --progress --report
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

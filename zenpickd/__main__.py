@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     from zenpickd.supervisor import Supervisor
 
     sup = Supervisor(cfg, progress=args.progress)
+    sup.trainer_stderr = log_file  # with --progress the terminal shows only the progress line
     try:
         rc = asyncio.run(sup.run())
     except KeyboardInterrupt:

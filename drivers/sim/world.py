@@ -553,10 +553,11 @@ class World:
         with self.lock:
             if abs(self._w_cmd - self.gripper_target) > 1e-6:
                 return True
-            vs = [np.linalg.norm(self._pb.getBaseVelocity(b)[0]) for b in self._fingers]
-            g = self.gantry.velocity()
-            vg = math.hypot(math.hypot(g["x"], g["y"]), g["z"])
-            return max(vs) > vg + 0.01
+            # the opening changes only when the fingers move relative to each
+            # other: fingers squeezing an object that the belt drags move
+            # together, and that is settled, not busy
+            va, vb = (np.asarray(self._pb.getBaseVelocity(b)[0]) for b in self._fingers)
+            return float(np.linalg.norm(va - vb)) > 0.01
 
     def _grasp_logic(self) -> None:
         w = self._w_last = self._opening_true()

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import functools
 import itertools
 import json
 import sys
 
 import numpy as np
 import pytest
+from realtime import aio
 
 from drivers.camera.base import Camera, DepthFrame, Intrinsics
 from drivers.camera.openni2 import OpenNI2Camera
@@ -19,14 +19,6 @@ from drivers.health import Health, HealthState
 
 pytestmark = pytest.mark.timeout(30)
 INTR = Intrinsics(64, 48, 57.0, 57.5, 31.5, 23.5)
-
-
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
 
 
 class PatternCamera(Camera):

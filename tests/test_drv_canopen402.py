@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import functools
 import itertools
-import threading
 
 import pytest
+from realtime import aio, running
 
 from drivers.canopen import cia402
 from drivers.emulators.cia402 import Cia402Gantry
@@ -22,26 +21,12 @@ HOME = {"x": 0.05, "y": 0.04, "z": 0.3, "yaw": 0.0}
 _channels = itertools.count()
 
 
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
-
-
 @pytest.fixture
 def cell():
     world = KinematicCell()
     world.gantry.position.update({"x": 0.4, "y": 0.2, "z": 0.1, "yaw": 0.5})
-    stop = threading.Event()
-    t = threading.Thread(target=world.run_realtime, args=(stop,), daemon=True)
-    t.start()
-    try:
+    with running(world):
         yield world
-    finally:
-        stop.set()
-        t.join(2)
 
 
 @pytest.fixture

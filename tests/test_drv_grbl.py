@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import functools
-import threading
 
 import pytest
+from realtime import aio, running
 
 from drivers.emulators.grbl import GrblEmulator
 from drivers.emulators.standin import KinematicCell
@@ -19,26 +18,12 @@ pytestmark = pytest.mark.timeout(60)
 HOME = {"x": 0.02, "y": 0.03, "z": 0.4, "yaw": 0.0}
 
 
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
-
-
 @pytest.fixture
 def cell():
     world = KinematicCell()
     world.gantry.position.update({"x": 0.3, "y": 0.2, "z": 0.1})
-    stop = threading.Event()
-    t = threading.Thread(target=world.run_realtime, args=(stop,), daemon=True)
-    t.start()
-    try:
+    with running(world):
         yield world
-    finally:
-        stop.set()
-        t.join(2)
 
 
 @pytest.fixture

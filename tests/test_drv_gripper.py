@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import functools
 import itertools
-import threading
 
 import pytest
+from realtime import aio, running
 
 from drivers.emulators.cia401 import Cia401Gripper
 from drivers.emulators.modbus_plc import ModbusPlcEmulator
@@ -24,25 +23,11 @@ pytestmark = pytest.mark.timeout(60)
 _channels = itertools.count()
 
 
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
-
-
 @pytest.fixture
 def cell():
     world = KinematicCell(gripper_speed=0.8)
-    stop = threading.Event()
-    t = threading.Thread(target=world.run_realtime, args=(stop,), daemon=True)
-    t.start()
-    try:
+    with running(world):
         yield world
-    finally:
-        stop.set()
-        t.join(2)
 
 
 def test_settle_reached_blocked_and_still_moving():

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import functools
-import threading
 
 import pytest
+from realtime import aio, running
 
 from drivers.emulators.modbus_plc import ModbusPlcEmulator
 from drivers.emulators.standin import KinematicCell
@@ -19,25 +18,11 @@ from drivers.plc.modbus import ModbusPlc, parse_status
 pytestmark = pytest.mark.timeout(60)
 
 
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
-
-
 @pytest.fixture
 def cell():
     world = KinematicCell()
-    stop = threading.Event()
-    t = threading.Thread(target=world.run_realtime, args=(stop,), daemon=True)
-    t.start()
-    try:
+    with running(world):
         yield world
-    finally:
-        stop.set()
-        t.join(2)
 
 
 @pytest.fixture

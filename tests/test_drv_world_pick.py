@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import threading
 
 import pytest
+from realtime import aio
 
 from drivers.emulators.cia402 import Cia402Gantry
 from drivers.emulators.modbus_plc import ModbusPlcEmulator
@@ -22,14 +22,6 @@ from drivers.gripper.plc import PlcGripper
 from drivers.plc.modbus import ModbusPlc
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def aio(fn):
-    """Run an async test body on a fresh event loop."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return asyncio.run(fn(*args, **kwargs))
-    return wrapper
 
 
 @pytest.fixture

@@ -19,11 +19,12 @@ import canopen
 
 from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1
 from drivers.emulators.backends import GripperBackend
+from drivers.emulators.lifecycle import TickingEmulator
 
 I16 = struct.Struct("<h")
 
 
-class Cia401Gripper:
+class Cia401Gripper(TickingEmulator):
     def __init__(self, world: GripperBackend, channel: str, interface: str = "virtual",
                  node_id: int = 5, scale: float = 1e-5, tick: float = 0.01, **bus_kwargs) -> None:
         self.world, self.channel, self.interface = world, channel, interface
@@ -47,25 +48,7 @@ class Cia401Gripper:
         self.node.nmt.state = "PRE-OPERATIONAL"
         self.node.nmt.stop_heartbeat()
         self.network.send_message(HEARTBEAT + self.node_id, bytes([0]))
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="cia401-emulator", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-            self._thread = None
-        if self.network is not None:
-            self.network.disconnect()
-            self.network = None
-
-    def __enter__(self) -> Cia401Gripper:
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+        self._start_ticking("cia401-emulator")
 
     def silence(self, silent: bool = True) -> None:
         self.silent = silent

@@ -44,6 +44,7 @@ from drivers.canopen.cia402 import (
     PDO,
 )
 from drivers.emulators.backends import AxisBackend
+from drivers.emulators.lifecycle import TickingEmulator
 
 log = logging.getLogger("drivers.emulators.cia402")
 
@@ -107,7 +108,7 @@ class _Drive:
         return int(obj.decode_raw(raw) if raw is not None else obj.default)
 
 
-class Cia402Gantry:
+class Cia402Gantry(TickingEmulator):
     """Four CiA 402 drives on ``interface``/``channel``, moving ``world.gantry``."""
 
     def __init__(self, world: AxisBackend, channel: str, interface: str = "virtual",
@@ -147,25 +148,7 @@ class Cia402Gantry:
             node.nmt.state = "PRE-OPERATIONAL"
             node.nmt.stop_heartbeat()          # the tick sends it (and can fall silent)
             self.network.send_message(HEARTBEAT + nid, bytes([0]))   # boot-up
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="cia402-emulator", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-            self._thread = None
-        if self.network is not None:
-            self.network.disconnect()
-            self.network = None
-
-    def __enter__(self) -> Cia402Gantry:
-        self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+        self._start_ticking("cia402-emulator")
 
     # -- faults ----------------------------------------------------------------
     def inject_following_error(self, axis: str) -> None:

@@ -30,10 +30,26 @@ class SimGripper(Gripper):
         mx = self.world.config.gripper.geometry.max_opening
         if not 0.0 <= opening <= mx:
             raise DeviceRefused(self.name, f"opening {opening:.4g} m outside [0, {mx:.4g}] m")
-        self.world.set_gripper_opening(opening)
-        await advance(self.world, 2 * self.world.config.physics_dt)
-        await advance_until(self.world, lambda: not self.world.gripper_busy, timeout, self.name,
-                            f"set opening {opening:.4g} m")
+        w = self.world
+        w.set_gripper_opening(opening)
+        await advance(w, 2 * w.config.physics_dt)
+        ramp_done = w.t + abs(w.gripper_opening() - opening) / w.config.gripper.speed
+        last = {"t": w.t, "w": w.gripper_opening()}
+
+        def settled() -> bool:
+            if not w.gripper_busy:
+                return True
+            # stalled: the valve has finished its ramp and the fingers have
+            # moved less than 2 mm in the last 0.2 s (an object jiggling
+            # between them keeps them "in motion" without going anywhere)
+            if w.t - last["t"] >= 0.2:
+                now = w.gripper_opening()
+                stalled = abs(now - last["w"]) < 0.002 and w.t >= ramp_done
+                last.update(t=w.t, w=now)
+                return stalled
+            return False
+
+        await advance_until(w, settled, timeout, self.name, f"set opening {opening:.4g} m")
         return await self.opening()
 
     async def opening(self) -> float:

@@ -294,7 +294,11 @@ class Supervisor:
             await asyncio.sleep(0.05)
         for t in self._tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        # bounded: a task that does not end must not keep the daemon from
+        # halting the devices and closing the store
+        pending = (await asyncio.wait(self._tasks, timeout=10.0))[1] if self._tasks else ()
+        if pending:
+            log.error("tasks_not_stopping", tasks=sorted(t.get_name() for t in pending))
         if self.devices is not None:
             await self._halt_all("shutdown")
             for name, dev in self.devices.items():
@@ -307,7 +311,10 @@ class Supervisor:
                 with contextlib.suppress(Exception):
                     w.close()
         if self.trainer is not None:
-            await self.trainer.close()
+            try:
+                await asyncio.wait_for(self.trainer.close(), 15.0)
+            except TimeoutError:
+                log.error("trainer_not_stopping")
         if self.store is not None:
             await self._in_store(self.store.close)
         await self.control.stop()

@@ -22,3 +22,18 @@ HEARTBEAT = 0x700
 NMT_OPERATIONAL = 0x05
 NMT_PRE_OPERATIONAL = 0x7F
 NMT_BOOTUP = 0x00
+
+
+async def open_network(bus: dict, loop, executor, device: str):
+    """Connect a ``canopen.Network`` to the python-can ``bus`` options off the
+    event loop (canopen blocks); DeviceLost naming ``device`` if it cannot."""
+    import canopen
+
+    from drivers.errors import DeviceLost
+
+    net = canopen.Network()
+    try:
+        await loop.run_in_executor(executor, lambda: net.connect(**bus))
+    except Exception as e:  # python-can raises CanError/OSError/ValueError by backend
+        raise DeviceLost(device, f"cannot open CAN bus {bus}: {e}") from e
+    return net

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen import AXIS_EDS, EMCY, HEARTBEAT, RPDO1, TPDO1, cia402
+from drivers.canopen import AXIS_EDS, EMCY, HEARTBEAT, RPDO1, TPDO1, cia402, open_network
 from drivers.canopen.cia402 import PDO
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gantry.base import Gantry, MotionLimits, Pose
@@ -308,12 +308,7 @@ class Canopen402Gantry(Gantry):
     async def _connect_once(self) -> None:
         self._state, self._detail, self._fault = HealthState.CONNECTING, "connecting", None
         if self.network is None:
-            net = canopen.Network()
-            try:
-                await self._loop.run_in_executor(self._exec, lambda: net.connect(**self.bus))
-            except Exception as e:
-                raise DeviceLost(self.name, f"cannot open CAN bus {self.bus}: {e}") from e
-            self.network = net
+            self.network = net = await open_network(self.bus, self._loop, self._exec, self.name)
             for a in self.axes.values():
                 a.node = canopen.RemoteNode(a.cfg.node_id, self.eds)
                 a.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout

@@ -22,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1
+from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1, open_network
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gripper.base import Gripper
 from drivers.gripper.settle import Settle
@@ -72,12 +72,7 @@ class Canopen401Gripper(Gripper):
         self._loop = asyncio.get_running_loop()
         self._fault, self._state, self._detail = None, HealthState.CONNECTING, "connecting"
         if self.network is None:
-            net = canopen.Network()
-            try:
-                await self._loop.run_in_executor(self._exec, lambda: net.connect(**self.bus))
-            except Exception as e:
-                raise DeviceLost(self.name, f"cannot open CAN bus {self.bus}: {e}") from e
-            self.network = net
+            self.network = net = await open_network(self.bus, self._loop, self._exec, self.name)
             self.node = canopen.RemoteNode(self.node_id, str(IO_EDS))
             self.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
             net.add_node(self.node)

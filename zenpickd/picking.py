@@ -133,13 +133,11 @@ class Picker:
         self.rng, self.executor = rng, executor
         self.phase: Phase = Phase.WAIT
         self.belt_speed = 0.0
-        self._wall_phase: dict[str, float] = {}
 
     # -- phases -----------------------------------------------------------
     async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
         self.phase = phase
         t0 = self.clock.now()
-        w0 = time.perf_counter()
         try:
             # the drivers enforce phase_timeout on their own clock; this wall
             # bound only catches a driver that does not return at all
@@ -148,9 +146,6 @@ class Picker:
             raise PhaseTimeout(phase, self.s.phase_timeout) from None
         finally:
             phases[phase.value] = phases.get(phase.value, 0.0) + (self.clock.now() - t0)
-            self._wall_phase[phase.value] = (
-                self._wall_phase.get(phase.value, 0.0) + time.perf_counter() - w0
-            )
 
     async def _move(self, pose: Pose) -> Pose:
         return await self.gantry.move_to(pose, timeout=self.s.phase_timeout)
@@ -169,7 +164,6 @@ class Picker:
     async def pick(self) -> PickResult:
         """One pick cycle; raises driver errors (DeviceError) for the supervisor."""
         phases: dict[str, float] = {}
-        self._wall_phase = {}
         cycle_t0 = self.clock.now()
         # capture, paired with the encoder
         enc_before = await self.plc.belt_position()

@@ -11,13 +11,11 @@ import asyncio
 import collections
 import contextlib
 import enum
-import json
 import os
 import signal
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -665,7 +663,3 @@ def _created(man: dict) -> float:
         return datetime.fromisoformat(str(v)).timestamp()
     except ValueError:
         return time.time()
-
-
-def write_summary(sup: Supervisor, path: Path) -> None:
-    path.write_text(json.dumps({"picks": sup.picks, "successes": sup.successes}))

@@ -193,3 +193,25 @@ def test_default_mix_makes_five_kinds_with_plausible_masses():
     kinds = {g["kind"] for g in gt.values()}
     assert kinds == {"stone", "brick", "wood", "metal", "sheet"}
     assert all(0.005 < g["mass"] < 15 for g in gt.values())
+
+
+
+def test_a_finger_knocked_off_its_guide_is_put_back_at_once():
+    # the finger constraint is as soft as the grip force in every direction;
+    # a finger thrown 0.3 m off (the pile, a solver blow-up) once read as a
+    # half-metre opening for 10 s and faulted the cell. A real finger stays on
+    # its guide, between its stops
+    w = World(seed=0, objects=EMPTY)
+    _go(w, x=0.75, y=0.5, z=0.3, yaw=0.0)
+    w.set_gripper_opening(0.1)
+    w.step(0.3)
+    pb, f = w._pb, w._fingers[1]
+    pb.resetBasePositionAndOrientation(f, (1.15, 0.5, 0.2),
+                                       pb.getQuaternionFromEuler((0.0, 1.2, 0.0)))
+    w.step(w.config.physics_dt)
+    assert w.finger_resets == 1
+    assert w.gripper_opening() == pytest.approx(0.1, abs=0.01)
+    w.set_gripper_opening(0.0)
+    w.step(0.5)
+    assert w.gripper_opening() < 0.004
+    assert w.finger_resets == 1      # normal moves are left alone

@@ -94,6 +94,9 @@ def grasp_capacity(
     return cap_f, cap_t
 
 
+_COS_HALF_25DEG = math.cos(math.radians(12.5))   # quaternion dot of a 25 degree tilt
+
+
 def _finger_hull(s: float, he: tuple[float, float, float], taper: float = 0.12,
                  tip: float = 0.004) -> np.ndarray:
     """Vertices of finger ``s`` (-1 or +1) in its body frame (box half extents
@@ -193,6 +196,7 @@ class World:
         he = (0.5 * geo.finger_thickness, 0.5 * geo.finger_width, 0.5 * geo.finger_length)
         self._fingers = []
         self._finger_cids = []
+        self.finger_resets = 0
         self._w_cmd = 0.0
         self._w_last = 0.0
         self._squeeze_t = 0.0
@@ -229,6 +233,33 @@ class World:
         centre = tip + np.array([0.0, 0.0, 0.5 * geo.finger_length])
         orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
         return tuple(float(v) for v in centre), orn
+
+    def _keep_finger_on_guide(self, s: float, body: int, pos: tuple, orn: tuple) -> None:
+        """A real finger moves only along its closing direction, up to the
+        mechanism's stops; the constraint that drives it here is as soft as
+        the grip force in every direction, so a heavy object lying on a finger
+        can pin it while the gantry goes on. A finger well beyond the lag a
+        fast move gives (measured: up to 9 cm off the guide, 7 degrees of
+        tilt, 5 cm past a stop) -- 12 cm off its guide, tilted 25 degrees, or
+        8 cm past its stops -- is put back where the valve drives it and
+        counted in ``finger_resets``."""
+        pb = self._pb
+        geo = self.config.gripper.geometry
+        cur, cur_orn = pb.getBasePositionAndOrientation(body)
+        g = self.gantry.position
+        dx, dy = math.cos(g["yaw"]), math.sin(g["yaw"])
+        ex, ey, ez = cur[0] - pos[0], cur[1] - pos[1], cur[2] - pos[2]
+        along = ex * dx + ey * dy
+        off2 = (ex - along * dx) ** 2 + (ey - along * dy) ** 2 + ez * ez
+        # the finger's tip along d as a half opening (m)
+        half = s * ((cur[0] - g["x"]) * dx + (cur[1] - g["y"]) * dy) - 0.5 * geo.finger_thickness
+        dot = abs(sum(a * b for a, b in zip(cur_orn, orn, strict=True)))
+        on_guide = off2 < 0.12 ** 2 and dot > _COS_HALF_25DEG
+        if on_guide and -0.08 <= half <= 0.5 * geo.max_opening + 0.08:
+            return
+        pb.resetBasePositionAndOrientation(body, pos, orn)
+        pb.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self.finger_resets += 1
 
     def grip_force(self, w: float) -> float:
         """Squeeze per finger (N) at opening ``w``: the linkage's lever falls
@@ -437,9 +468,10 @@ class World:
         step = cfg.gripper.speed * h
         self._w_cmd += max(-step, min(step, dw))
         f_grip = self.grip_force(self._w_last)
-        for s, cid in zip((-1.0, 1.0), self._finger_cids, strict=True):
+        for s, cid, body in zip((-1.0, 1.0), self._finger_cids, self._fingers, strict=True):
             pos, orn = self._finger_pose(s, self._w_cmd)
             pb.changeConstraint(cid, pos, orn, maxForce=f_grip)
+            self._keep_finger_on_guide(s, body, pos, orn)
         self._drive_belt()
         if self._grasp is not None:
             gp, go = self._gripper_pose_world()

@@ -172,11 +172,12 @@ def test_calibration_sphere_is_visual_only_and_follows_the_gripper():
         _, g, gr, _ = await _devices(w)
         await g.home()
         await gr.mount_calibration_sphere(0.025, 0.03)
-        # the sphere's centre 1 cm above the belt: it reaches well into the box
-        await g.move_to(Pose(0.75, 0.5, 0.04, 0.0))
+        # the closed tips 5 mm above the box, the sphere's centre 2.5 cm above
+        # the belt: the sphere lies wholly inside the box
+        await g.move_to(Pose(0.75, 0.5, 0.055, 0.0))
         await SimClock(w).sleep(0.5)
         centre, r = w.calibration_sphere
-        assert centre == pytest.approx((0.75, 0.5, 0.01), abs=1e-9) and r == 0.025
+        assert centre == pytest.approx((0.75, 0.5, 0.025), abs=1e-9) and r == 0.025
         body = w._calib_sphere[0]
         assert w._pb.getCollisionShapeData(body, -1) == ()
         assert not w._pb.getContactPoints(bodyA=body)

@@ -215,3 +215,19 @@ def test_a_finger_knocked_off_its_guide_is_put_back_at_once():
     w.step(0.5)
     assert w.gripper_opening() < 0.004
     assert w.finger_resets == 1      # normal moves are left alone
+
+
+def test_ground_truth_aimed_picks_mostly_reach_the_chute():
+    # the sim's ceiling for a good policy (tools/oracle_picks.py): gripped
+    # through the centre of mass across the least width, most objects of the
+    # default mix are held and thrown. A gripper too weak for the mix (the
+    # first sim's 25 N per finger: 0-1 of 12) makes learning pointless
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from oracle_picks import run
+    res = run(12, 0, 12, log=lambda m: None)
+    assert res["picks"] == 12
+    assert res["in_chute"] >= 6, res
+    weak = run(12, 0, 12, grip_force=25.0, log=lambda m: None)
+    assert weak["in_chute"] <= 2, weak

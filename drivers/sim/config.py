@@ -64,7 +64,7 @@ class GripperConfig:
     finger (N), opening-sensor noise sigma (m)."""
 
     geometry: FingerGeometry = field(default_factory=FingerGeometry)
-    force: float = 25.0
+    force: float = 150.0
     speed: float = 0.8
     sensor_noise: float = 0.5e-3
     finger_mass: float = 0.3

@@ -231,3 +231,22 @@ def test_ground_truth_aimed_picks_mostly_reach_the_chute():
     assert res["in_chute"] >= 6, res
     weak = run(12, 0, 12, grip_force=25.0, log=lambda m: None)
     assert weak["in_chute"] <= 2, weak
+
+
+def test_a_held_thin_stick_reads_its_thickness_not_closed():
+    # gripped objects are rigid: the 150 N squeeze must not drive the fingers
+    # through a 15 mm stick (the sensor would call a held stick a slip)
+    w = World(seed=0, objects=EMPTY)
+    stick = WasteSpec("wood", [Part("box", half_extents=(0.0075, 0.15, 0.02))], 0.1, 0.6,
+                      (0.015, 0.3, 0.04))
+    b = w.add_object(stick, (0.75, 0.5, 0.021))
+    w.step(0.3)
+    _go(w, x=0.75, y=0.5, z=0.3, yaw=0.0)
+    w.set_gripper_opening(0.08)
+    w.step(0.3)
+    _go(w, z=0.005)
+    w.set_gripper_opening(0.0)
+    w.step(0.5)
+    _go(w, z=0.4)
+    assert w.held_object() == b
+    assert w.gripper_opening() == pytest.approx(0.015, abs=0.004)

@@ -66,6 +66,7 @@ class _Grasp:
     capacity_torque: float
     arm: float
     luck: float
+    width: float = 0.0   # the opening when it was gripped (m): the fingers stop there
 
 
 def grasp_capacity(
@@ -468,8 +469,12 @@ class World:
         step = cfg.gripper.speed * h
         self._w_cmd += max(-step, min(step, dw))
         f_grip = self.grip_force(self._w_last)
+        # a gripped object is rigid: the fingers stop where they gripped it
+        # (the squeeze otherwise drives them into thin objects, and the
+        # opening sensor reads 'closed on nothing' for a held stick)
+        w_drive = self._w_cmd if self._grasp is None else max(self._w_cmd, self._grasp.width)
         for s, cid, body in zip((-1.0, 1.0), self._finger_cids, self._fingers, strict=True):
-            pos, orn = self._finger_pose(s, self._w_cmd)
+            pos, orn = self._finger_pose(s, w_drive)
             pb.changeConstraint(cid, pos, orn, maxForce=f_grip)
             self._keep_finger_on_guide(s, body, pos, orn)
         self._drive_belt()
@@ -662,7 +667,7 @@ class World:
         cid = pb.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0), (0, 0, 0), op,
                                   childFrameOrientation=oo)
         pb.changeConstraint(cid, op, oo, maxForce=2000.0)
-        self._grasp = _Grasp(body, cid, rp, ro, cap_f, cap_t, arm, luck)
+        self._grasp = _Grasp(body, cid, rp, ro, cap_f, cap_t, arm, luck, self._w_last)
         o.where = "held"
 
     def _release(self) -> None:

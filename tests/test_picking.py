@@ -89,6 +89,9 @@ def test_isolated_box_goes_to_the_chute(belt_speed):
         picker.planner = FixedPlanner(_planner(w), _across(x0, 0.5))
         chute0 = w.chute_count
         res = await picker.pick()
+        # the pick ends while the fingers still open and the box falls
+        await picker.settle_release()
+        await picker.clock.sleep(1.0)
         return res, chute0
 
     res, chute0 = asyncio.run(main())

@@ -105,8 +105,11 @@ class PickingConfig(_Strict):
     p_low: float = Field(default=0.05, ge=0.0, le=1.0)
     slip_opening: float = Field(default=0.012, ge=0.0)
     """An opening below this during lift or throw means the object slipped (m)."""
-    approach_clearance: float = Field(default=0.10, ge=0.0)
-    """Pre-grasp height above the handle before the descent (m)."""
+    approach_clearance: float = Field(default=0.0, ge=0.0)
+    """A stop this far above the handle before the descent (m); 0 = descend
+    from the travel height in one move."""
+    release_dwell: float = Field(default=0.1, ge=0.0)
+    """Wait at the chute after the release command before leaving (s)."""
     lift_height: float = Field(default=0.40, gt=0.0)
     belt_speed: float = Field(default=0.05, ge=0.0)
     """Belt speed in continuous mode, m/s."""

@@ -55,13 +55,19 @@ class PickSettings:
     """The numbers of one pick (metres, seconds); see ``PickingConfig``."""
 
     safe_z: float = 0.45
-    approach_clearance: float = 0.10
+    approach_clearance: float = 0.0
+    """A stop this far above the handle before the descent (m); 0 = none."""
     lift_height: float = 0.40
     chute: tuple[float, float, float] = (0.75, 1.3, 0.45)
     slip_opening: float = 0.012
     phase_timeout: float = 10.0
     z_min: float = 0.0
     """Lowest gantry z (m): the closed tips at the belt surface."""
+    release_dwell: float = 0.1
+    """Wait at the chute after the release command before leaving (s); the
+    fingers go on opening during the next approach."""
+    watch_period: float = 0.05
+    """Opening-sensor period while carrying to the chute (s)."""
 
 
 @dataclass
@@ -105,6 +111,13 @@ def move_time(a: Pose, b: Pose, lim: MotionLimits) -> float:
     )
 
 
+def _log_release_error(task: asyncio.Task) -> None:
+    """A release that failed with nobody awaiting it (picking stopped) is logged;
+    the next approach awaits it and raises the error itself."""
+    if not task.cancelled() and task.exception() is not None:
+        log.warning("release_failed", error=str(task.exception()))
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -133,6 +146,7 @@ class Picker:
         self.rng, self.executor = rng, executor
         self.phase: Phase = Phase.WAIT
         self.belt_speed = 0.0
+        self._opening: asyncio.Task | None = None   # release still opening the fingers
 
     # -- phases -----------------------------------------------------------
     async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
@@ -195,14 +209,15 @@ class Picker:
         # gantry z is the closed-tip height; at contact the tips (opening w)
         # sit at the handle height
         z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
-        z_pre = max(z_grip + s.approach_clearance, h["z"] + s.approach_clearance)
-
         async def approach():
+            # the fingers open while the gantry travels at the safe height
             if here.z < s.safe_z - 1e-3:
                 await self._move(Pose(here.x, here.y, s.safe_z, here.yaw))
-            await self._track(h["x"], h["y"], s.safe_z, yaw, enc0)
-            await self.gripper.set_opening(open_w, timeout=s.phase_timeout)
-            await self._track(h["x"], h["y"], z_pre, yaw, enc0)
+            await asyncio.gather(self._track(h["x"], h["y"], s.safe_z, yaw, enc0),
+                                 self._open(open_w))
+            if s.approach_clearance > 0:
+                z_pre = max(z_grip, h["z"]) + s.approach_clearance
+                await self._track(h["x"], h["y"], min(z_pre, s.safe_z), yaw, enc0)
 
         await self._timed(Phase.APPROACH, approach(), phases)
         await self._timed(Phase.DESCEND, self._track(h["x"], h["y"], z_grip, yaw, enc0), phases)
@@ -230,22 +245,42 @@ class Picker:
         p = await self.gantry.pose()
         await self._move(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw))
 
+    async def _open(self, opening: float) -> float:
+        """Set the opening, after any release still in progress."""
+        await self.settle_release()
+        return await self.gripper.set_opening(opening, timeout=self.s.phase_timeout)
+
+    async def settle_release(self) -> None:
+        """Wait for the last release to finish opening (its errors surface here)."""
+        task, self._opening = self._opening, None
+        if task is not None:
+            await task
+
     async def _throw(self) -> bool:
-        """Carry to the chute watching the opening sensor; True if it slipped."""
+        """Carry to the chute in one move, the opening sensor watched every
+        ``watch_period`` s on the way and once more at the chute; True if it
+        slipped. Released either way: the fingers are commanded open and the
+        gantry leaves after ``release_dwell`` s while they go on opening."""
         cx, cy, cz = self.s.chute
         p = await self.gantry.pose()
-        # two legs, the sensor read between them and before release
-        mid = Pose(0.5 * (p.x + cx), 0.5 * (p.y + cy), max(cz, p.z), p.yaw)
-        await self._move(mid)
-        if await self.gripper.opening() < self.s.slip_opening:
-            await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
-            return True
-        await self._move(Pose(cx, cy, cz, p.yaw))
-        if await self.gripper.opening() < self.s.slip_opening:
-            await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
-            return True
-        await self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout)
-        return False
+        move = asyncio.ensure_future(self._move(Pose(cx, cy, max(cz, p.z), p.yaw)))
+        lowest = math.inf
+        try:
+            while not move.done():
+                lowest = min(lowest, await self.gripper.opening())
+                if lowest < self.s.slip_opening:
+                    break                   # slipped: the move just finishes
+                await self.clock.sleep(self.s.watch_period)
+            await move
+        finally:
+            if not move.done():             # an error above: do not leave it running
+                move.cancel()
+        lowest = min(lowest, await self.gripper.opening())
+        self._opening = asyncio.ensure_future(
+            self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout))
+        self._opening.add_done_callback(_log_release_error)
+        await self.clock.sleep(self.s.release_dwell)
+        return lowest < self.s.slip_opening
 
     async def release_and_park(self, park: tuple[float, float, float]) -> None:
         """Open the gripper above the belt and go to the park pose."""

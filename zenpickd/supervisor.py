@@ -229,6 +229,7 @@ class Supervisor:
             safe_z=cfg.gantry.safe_z, approach_clearance=p.approach_clearance,
             lift_height=p.lift_height, chute=tuple(cfg.gantry.chute),
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
+            release_dwell=p.release_dwell,
         )
         d = self.devices
         self.picker = Picker(camera=d.camera, gantry=d.gantry, gripper=d.gripper, plc=d.plc,

@@ -61,3 +61,51 @@ def test_clean_conveyor_quick_counts_add_up(out):
     rows = list(csv.DictReader((out / "cc" / "attempts.csv").read_text().splitlines()))
     assert len(rows) == res["attempts"]
     assert (out / "cc" / "snapshots.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_scorer_credits_a_chute_arrival_to_the_pick_that_released_it():
+    # the picker leaves the chute while the object still falls: the arrival
+    # is seen during the next pick and must count for the one that threw it
+    from types import SimpleNamespace
+
+    sys.path.insert(0, str(ROOT / "tools"))
+    import experiment as ex
+
+    from drivers.sim.lockstep import SimClock
+    from drivers.sim.waste import ObjectMix, Part, WasteSpec
+    from drivers.sim.world import World
+
+    w = World(seed=0, objects=ObjectMix(count=0, kinds={}))
+    box = WasteSpec("brick", [Part("box", half_extents=(0.03, 0.05, 0.025))], 0.3, 0.7,
+                    (0.06, 0.1, 0.05))
+    w.add_object(box, (0.75, 0.5, 0.026))
+    w.step(0.3)
+    sup = SimpleNamespace(devices=SimpleNamespace(world=w, clock=SimClock(w)))
+
+    def res(verdict):
+        return SimpleNamespace(attempted=True, verdict=verdict, score=None, model_version=None,
+                               phases={"cycle": 1.0}, reason="", plan=None)
+
+    def go(**t):
+        w.gantry.command(t)
+        while w.gantry.moving:
+            w.step(0.02)
+
+    sc = ex.Scorer()
+    sc.start(w)
+    go(x=0.75, y=0.5, z=0.3, yaw=0.0)
+    w.set_gripper_opening(0.12)
+    w.step(0.3)
+    go(z=0.01)
+    w.set_gripper_opening(0.0)
+    w.step(0.4)
+    go(z=0.45)
+    go(**dict(zip("xyz", w.config.chute.throw.as_tuple()[:3], strict=True)))
+    w.set_gripper_opening(0.25)
+    w.step(0.1)                           # released, still falling
+    sc(sup, res("success"))
+    assert [r.verdict_truth for r in sc.rows] == [0]
+    w.step(1.0)                           # lands in the chute during the next pick
+    sc(sup, res("failure"))
+    assert [r.verdict_truth for r in sc.rows] == [1, 0]
+    w.close()

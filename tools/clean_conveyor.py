@@ -84,6 +84,8 @@ def main(argv=None) -> int:
                     help="attempt store to start from (copied, not modified)")
     ap.add_argument("--limit", type=float, default=1800.0, help="simulated seconds")
     ap.add_argument("--out", type=Path, default=Path("out/clean_conveyor"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the daemon, as zenpickd --set (repeatable)")
     ap.add_argument("--quick", action="store_true", help="tiny run for tests")
     args = ap.parse_args(argv)
     objects, limit = args.objects, args.limit
@@ -101,6 +103,8 @@ def main(argv=None) -> int:
         extra["learning"].update(min_samples=10, min_per_class=2)
     if args.objects_config is not None:
         extra["sim"]["objects_file"] = str(args.objects_config)
+    for item in args.set:
+        extra = ex.cfgmod.merge(extra, ex.cfgmod.parse_override(item))
     ov = ex.overrides(state, args.seed, extra)
     ender = Ender(limit)
     scorer = ex.Scorer(keep_heightmaps=True)

@@ -43,35 +43,52 @@ class Row:
 
 @dataclass
 class Scorer:
-    """Pick observer: labels each attempt by ground truth (did an object reach
-    the chute during the pick?) beside the opening sensor's verdict."""
+    """Pick observer: labels each attempt by ground truth beside the opening
+    sensor's verdict. An attempt is a true success when an object the gripper
+    let go during it reaches the chute -- also after the pick has ended (the
+    fingers release at the chute and the gantry leaves while the object
+    falls), so arrivals are credited to the pick that released them."""
 
     rows: list[Row] = field(default_factory=list)
     keep_heightmaps: bool = False
     heightmaps: list = field(default_factory=list)
     """(attempts so far, heightmap float16) of every plan, when kept."""
-    _chute: int | None = None
+    _counts: dict = field(default_factory=dict)
+    _released_by: dict = field(default_factory=dict)
+    _t_seen: float = -1.0
 
     def chute_total(self, world) -> int:
         return sum(o["in_chute"] for o in world.ground_truth().values())
 
     def __call__(self, sup, res) -> None:
         world = sup.devices.world
-        total = self.chute_total(world)
-        prev = self._chute if self._chute is not None else self._start
-        self._chute = total
         if self.keep_heightmaps and res.plan is not None:
             self.heightmaps.append((len(self.rows), res.plan.heightmap.astype(np.float16)))
-        if not res.attempted:
-            return
-        self.rows.append(Row(
-            attempt=len(self.rows) + 1, score=res.score,
-            verdict_sensor=int(res.verdict == "success"), verdict_truth=int(total > prev),
-            model_version=res.model_version, cycle_s=res.phases.get("cycle", float("nan")),
-            clock_s=sup.devices.clock.now(), reason=res.reason))
+        if res.attempted:
+            self.rows.append(Row(
+                attempt=len(self.rows) + 1, score=res.score,
+                verdict_sensor=int(res.verdict == "success"), verdict_truth=0,
+                model_version=res.model_version, cycle_s=res.phases.get("cycle", float("nan")),
+                clock_s=sup.devices.clock.now(), reason=res.reason))
+        self.credit(world, self.rows[-1] if res.attempted else None)
+
+    def credit(self, world, row: Row | None) -> None:
+        """Tie releases since the last call to ``row``; credit chute arrivals
+        to the rows that released those objects."""
+        for t, body in list(world.releases):
+            if t > self._t_seen:
+                self._t_seen = t
+                if row is not None:
+                    self._released_by[body] = row
+        for body, g in world.ground_truth().items():
+            n = g["in_chute"]
+            if n > self._counts.get(body, 0) and body in self._released_by:
+                self._released_by.pop(body).verdict_truth = 1
+            self._counts[body] = n
 
     def start(self, world) -> None:
-        self._start = self.chute_total(world)
+        self._counts = {b: g["in_chute"] for b, g in world.ground_truth().items()}
+        self._t_seen = world.releases[-1][0] if world.releases else -1.0
 
 
 def overrides(state: Path, seed: int, extra: dict) -> dict:

@@ -55,6 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", type=int, default=None, help="override the mix's count")
     ap.add_argument("--block", type=int, default=25)
     ap.add_argument("--out", type=Path, default=Path("out/learning_curve"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the daemon, as zenpickd --set (repeatable)")
     ap.add_argument("--quick", action="store_true",
                     help="tiny run for tests: 30 attempts, few objects, early training")
     args = ap.parse_args(argv)
@@ -71,6 +73,8 @@ def main(argv=None) -> int:
         extra = ex.cfgmod.merge(extra, {"sim": {"objects_file": str(args.objects_config)}})
     if args.objects is not None:
         extra = ex.cfgmod.merge(extra, {"sim": {"objects": args.objects}})
+    for item in args.set:
+        extra = ex.cfgmod.merge(extra, ex.cfgmod.parse_override(item))
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     calib = out / "calibration.json"

@@ -53,8 +53,8 @@ class CameraConfig:
 class ChuteConfig:
     """The chute mouth beside the belt (x, y ranges), and the throw pose above it."""
 
-    x: tuple[float, float] = (0.45, 1.05)
-    y: tuple[float, float] = (1.15, 1.5)
+    x: tuple[float, float] = (0.35, 1.15)
+    y: tuple[float, float] = (1.05, 1.6)
     throw: Pose = field(default_factory=lambda: Pose(0.75, 1.3, 0.45, 0.0))
 
 

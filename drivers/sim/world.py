@@ -22,6 +22,7 @@ Decisions (measured, see docs/sim.md):
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -160,6 +161,9 @@ class World:
         self._build_camera()
         self._objs: dict[int, _Obj] = {}
         self._grasp: _Grasp | None = None
+        self.releases: collections.deque[tuple[float, int]] = collections.deque(maxlen=1000)
+        """(sim time s, object id) of each object the gripper let go (opened or
+        slipped): ground truth for scoring which pick put what into the chute."""
         self._rejected: int | None = None   # body whose grasp failed the model, until reopened
         self._prev_vel = np.zeros(3)
         self._acc = np.zeros(3)
@@ -676,6 +680,10 @@ class World:
             return
         self._pb.removeConstraint(g.cid)
         self._grasp = None
+        self.releases.append((self.t, g.body))
+        # the fingers start from where they held it: from the valve's closed
+        # command they would squeeze the object out at metres per second
+        self._w_cmd = max(self._w_cmd, g.width)
         o = self._objs[g.body]
         if o.where == "held":
             o.where = "working"

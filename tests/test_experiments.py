@@ -109,3 +109,24 @@ def test_scorer_credits_a_chute_arrival_to_the_pick_that_released_it():
     sc(sup, res("failure"))
     assert [r.verdict_truth for r in sc.rows] == [1, 0]
     w.close()
+
+
+def test_learning_curve_seeds_known_answer(tmp_path, capsys):
+    sys.path.insert(0, str(ROOT / "tools"))
+    import learning_curve_seeds as lcs
+
+    # seed a: blocks of 4 at 25 %, 100 %; seed b: 50 %, 75 %
+    for d, labels in (("a", [1, 0, 0, 0, 1, 1, 1, 1]), ("b", [1, 1, 0, 0, 1, 1, 1, 0])):
+        (tmp_path / d).mkdir()
+        with open(tmp_path / d / "every-10s.csv", "w") as f:
+            f.write("attempt,score,verdict_sensor,verdict_truth,model_version,cycle_s,clock_s,"
+                    "reason\n")
+            for i, v in enumerate(labels):
+                f.write(f"{i + 1},,{v},{v},,1.0,{i},x\n")
+    assert lcs.main([str(tmp_path / "a"), str(tmp_path / "b"), "--block", "4",
+                     "--png", str(tmp_path / "s.png")]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    r = res["every-10s"]
+    assert r["mean"] == [0.375, 0.875] and r["min"] == [0.25, 0.75] and r["max"] == [0.5, 1.0]
+    assert r["first_block_at_target"] == [8, None]
+    assert (tmp_path / "s.png").stat().st_size > 1000

@@ -157,3 +157,35 @@ def test_bench_quick_reports_the_figures():
                 "handles_ms", "features_ms", "score_ms"):
         assert key in figures
     assert figures["candidates"] > 0 and figures["dtcwt_speedup"] > 1
+
+
+def test_not_worth_picking_follows_the_models_base_rate(tmp_path):
+    # a model trained where 80 % of picks hold: a best handle at 0.3 is not
+    # worth a cycle (the belt advances instead); early, at 10 %, it still is
+    from drivers.sim.waste import ObjectMix
+    from drivers.sim.world import World
+    from zenpickd.calibration import ProjectiveCalibration
+    from zenpickd.gripper import GripperModel
+    from zenpickd.learning.model import LoadedModel
+    from zenpickd.perception.grid import Grid
+    from zenpickd.perception.pipeline import Planner
+
+    w = World(seed=0, objects=ObjectMix(count=0, kinds={}))
+    cal = ProjectiveCalibration(matrix=w.true_projective_matrix(), rms=0.0, max_residual=0.0)
+    pl = Planner(cal, Grid(), GripperModel(w.config.gripper.geometry), low=0.1, low_rel=0.5)
+    w.close()
+
+    def model(pos, n):
+        return LoadedModel(1, {"sample_count": n, "positives": pos, "feature_length": 3},
+                           tmp_path, None)
+
+    assert model(240, 300).base_rate == pytest.approx(0.8)
+    assert pl.low_for(model(240, 300)) == pytest.approx(0.4)
+    assert pl.low_for(model(3, 30)) == pytest.approx(0.1)      # the absolute floor
+    assert pl.low_for(None) == pytest.approx(0.1)
+    assert model(0, 0).base_rate == 0.0
+    s = np.array([0.3, 0.2])
+    assert choose(s, np.random.default_rng(0), low=pl.low_for(model(240, 300)),
+                  p_low=0.0).reason == "nothing_worth_picking"
+    assert choose(s, np.random.default_rng(0), low=pl.low_for(model(3, 30)),
+                  p_low=0.0).reason == "best"

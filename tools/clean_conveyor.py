@@ -119,14 +119,16 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     world = sup.devices.world if sup.devices else None
     counts = {"in_chute": 0, "lost": 0, "left": objects}
+    by_kind: dict[str, dict[str, int]] = {}
     if world is not None:
-        gt = world.ground_truth().values()
-        where = [o["where"] for o in gt]
-        counts = {
-            "in_chute": sum(w == "in_chute" for w in where),
-            "lost": sum(w in ("lost", "floor", "downstream") for w in where),
-            "left": sum(w in ("working", "upstream", "held") for w in where),
-        }
+        classes = {"in_chute": ("in_chute",), "lost": ("lost", "floor", "downstream"),
+                   "left": ("working", "upstream", "held")}
+        gt = list(world.ground_truth().values())
+        counts = {c: sum(o["where"] in ws for o in gt) for c, ws in classes.items()}
+        for o in gt:
+            k = by_kind.setdefault(o["kind"], dict.fromkeys(classes, 0))
+            for c, ws in classes.items():
+                k[c] += o["where"] in ws
     rows = scorer.rows
     ex.write_csv(rows, args.out / "attempts.csv")
     png = args.out / "snapshots.png"
@@ -143,6 +145,7 @@ def main(argv=None) -> int:
         "label_noise": ex.label_noise(rows), "ended": ender.reason, "fault": sup.fault,
         "sim_s": round(sup.devices.clock.now(), 1) if sup.devices else None,
         "wall_s": round(wall, 1), "png": str(png) if hms else None,
+        "by_kind": dict(sorted(by_kind.items())),
     }
     print(f"objects {objects}: in chute {counts['in_chute']}, lost {counts['lost']}, "
           f"left {counts['left']}; attempts {len(rows)}, success "

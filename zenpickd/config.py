@@ -102,7 +102,11 @@ class PickingConfig(_Strict):
     n_sample: int = Field(default=200, ge=1)
     n_angles: int = Field(default=16, ge=2)
     low_score: float = Field(default=0.1, ge=0.0, le=1.0)
+    """Below this best score nothing is worth picking (but see p_low)."""
+    low_score_rel: float = Field(default=0.5, ge=0.0, le=1.0)
+    """...nor below this times the model's training success share."""
     p_low: float = Field(default=0.05, ge=0.0, le=1.0)
+    """Chance of trying a best handle that is not worth picking anyway."""
     slip_opening: float = Field(default=0.012, ge=0.0)
     """An opening below this during lift or throw means the object slipped (m)."""
     approach_clearance: float = Field(default=0.0, ge=0.0)

@@ -223,7 +223,9 @@ class Supervisor:
         fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
         self.feature_cfg = fcfg
         self.planner = Planner(self.calibration, grid, gm, fcfg,
-                               n_sample=cfg.picking.n_sample, n_angles=cfg.picking.n_angles)
+                               n_sample=cfg.picking.n_sample, n_angles=cfg.picking.n_angles,
+                               low=cfg.picking.low_score, p_low=cfg.picking.p_low,
+                               low_rel=cfg.picking.low_score_rel)
         p = cfg.picking
         settings = PickSettings(
             safe_z=cfg.gantry.safe_z, approach_clearance=p.approach_clearance,

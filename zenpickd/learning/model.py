@@ -69,6 +69,12 @@ class LoadedModel:
     def feature_length(self) -> int:
         return int(self.manifest["feature_length"])
 
+    @property
+    def base_rate(self) -> float:
+        """Share of successes among the attempts it was trained on (0 if none)."""
+        n = int(self.manifest.get("sample_count", 0))
+        return int(self.manifest.get("positives", 0)) / n if n > 0 else 0.0
+
     def score(self, x: np.ndarray) -> np.ndarray:
         """Success scores (N,) float64 in [0, 1] (share of success votes) of X (N, F)."""
         x = np.asarray(x, dtype=np.float32)

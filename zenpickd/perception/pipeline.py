@@ -78,7 +78,10 @@ class Planner:
     heightmap grid; gripper: ``zenpickd.gripper.GripperModel``; feature_cfg:
     the features (its finger_thickness is replaced by the gripper's);
     n_sample: stage-1 sample size; n_angles: closing directions searched;
-    low, p_low: the choice's low-score rule; denoise: search the handles
+    low, p_low: the choice's low-score rule; low_rel: the threshold is at
+        least ``low_rel`` times the model's ``base_rate`` (its training
+        data's success share), so "not worth picking" follows what this
+        cell's picks achieve; denoise: search the handles
     (and check their extra openings) on the 3 x 3 median of the heightmap
     (features still see the heightmap itself); min_rise, min_weight: the
     handle filter of ``find_handles`` (m).
@@ -86,8 +89,8 @@ class Planner:
 
     def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
                  n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
-                 p_low: float = 0.05, denoise: bool = True, min_rise: float | None = None,
-                 min_weight: float = 0.0) -> None:
+                 p_low: float = 0.05, low_rel: float = 0.0, denoise: bool = True,
+                 min_rise: float | None = None, min_weight: float = 0.0) -> None:
         from zenpickd.perception.handles import MIN_RISE
 
         if not isinstance(grid, Grid):
@@ -99,7 +102,7 @@ class Planner:
         self.feature_cfg = dataclasses.replace(cfg, finger_thickness=thickness)
         self.calib, self.grid, self.gripper = calib, grid, gripper
         self.n_sample, self.n_angles = int(n_sample), int(n_angles)
-        self.low, self.p_low = float(low), float(p_low)
+        self.low, self.p_low, self.low_rel = float(low), float(p_low), float(low_rel)
         self.denoise = bool(denoise)
         self.min_rise = MIN_RISE if min_rise is None else float(min_rise)
         self.min_weight = float(min_weight)
@@ -123,6 +126,10 @@ class Planner:
         if p is None or p.image_shape != d.shape:
             p = self._projector = HeightmapProjector(self.calib, self.grid, d.shape)
         return p(d)
+
+    def low_for(self, model) -> float:
+        """The low-score threshold with ``model``: max(low, low_rel * base rate)."""
+        return max(self.low, self.low_rel * float(getattr(model, "base_rate", 0.0) or 0.0))
 
     def plan(self, depth, model=None, rng: np.random.Generator | None = None, *,
              all_handles: bool = False) -> Plan:
@@ -182,7 +189,7 @@ class Planner:
         lap("features")
         scores = None if model is None else score_candidates(model, feats)
         lap("score")
-        choice = choose(scores, rng, n=len(cands), low=self.low, p_low=self.p_low)
+        choice = choose(scores, rng, n=len(cands), low=self.low_for(model), p_low=self.p_low)
         chosen = None if choice.index is None else cands.row(choice.index)
         lap("choose")
         timings["total"] = time.perf_counter() - t_start
@@ -221,7 +228,8 @@ class Planner:
         timings["features"], timings["score"] = t_feat, t_score
         timings["sample"] = time.perf_counter() - t - t_feat - t_score
         t = time.perf_counter()
-        choice = choose(all_scores, rng, n=len(cands), low=self.low, p_low=self.p_low)
+        choice = choose(all_scores, rng, n=len(cands), low=self.low_for(model),
+                        p_low=self.p_low)
         pick = cands.take(np.arange(len(cands)) == choice.index)
         feats, slices = compute_features(hm, unknown, self.grid, pick, self.feature_cfg)
         chosen = None if choice.index is None else cands.row(choice.index)

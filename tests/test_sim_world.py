@@ -26,6 +26,16 @@ def _go(w, **target):
         w.step(0.02)
 
 
+def _close_on(w, x, y, opening, z, settle=0.4):
+    """Open to ``opening`` above (x, y), descend to gantry ``z``, close."""
+    _go(w, x=x, y=y, z=0.3, yaw=0.0)
+    w.set_gripper_opening(opening)
+    w.step(0.3)
+    _go(w, z=z)
+    w.set_gripper_opening(0.0)
+    w.step(settle)
+
+
 def test_same_seed_same_pile_and_outcome_other_seed_differs():
     def run(seed):
         w = World(seed=seed, objects=_small_mix())
@@ -97,12 +107,7 @@ def test_centred_grasp_of_a_light_box_holds_and_reaches_the_chute():
     w = World(seed=0, objects=EMPTY)
     b = w.add_object(_box(), (0.75, 0.5, 0.026))
     w.step(0.3)
-    _go(w, x=0.75, y=0.5, z=0.3, yaw=0.0)
-    w.set_gripper_opening(0.12)
-    w.step(0.3)
-    _go(w, z=0.01)
-    w.set_gripper_opening(0.0)
-    w.step(0.4)
+    _close_on(w, 0.75, 0.5, 0.12, 0.01)
     assert w.gripper_opening() == pytest.approx(0.06, abs=0.006)   # fingers stop on the box
     _go(w, z=0.4)
     assert w.held_object() == b
@@ -115,12 +120,7 @@ def test_centred_grasp_of_a_light_box_holds_and_reaches_the_chute():
 
 def test_closing_on_empty_belt_reads_closed():
     w = World(seed=0, objects=EMPTY)
-    _go(w, x=0.75, y=0.5, z=0.3)
-    w.set_gripper_opening(0.1)
-    w.step(0.3)
-    _go(w, z=0.01)
-    w.set_gripper_opening(0.0)
-    w.step(0.4)
+    _close_on(w, 0.75, 0.5, 0.1, 0.01)
     _go(w, z=0.4)
     assert w.gripper_opening() < 0.004
     assert w.held_object() is None
@@ -241,12 +241,7 @@ def test_a_held_thin_stick_reads_its_thickness_not_closed():
                       (0.015, 0.3, 0.04))
     b = w.add_object(stick, (0.75, 0.5, 0.021))
     w.step(0.3)
-    _go(w, x=0.75, y=0.5, z=0.3, yaw=0.0)
-    w.set_gripper_opening(0.08)
-    w.step(0.3)
-    _go(w, z=0.005)
-    w.set_gripper_opening(0.0)
-    w.step(0.5)
+    _close_on(w, 0.75, 0.5, 0.08, 0.005, settle=0.5)
     _go(w, z=0.4)
     assert w.held_object() == b
     assert w.gripper_opening() == pytest.approx(0.015, abs=0.004)

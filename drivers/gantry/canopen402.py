@@ -39,6 +39,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.canopen import AXIS_EDS, EMCY, HEARTBEAT, RPDO1, TPDO1, cia402, open_network
 from drivers.canopen.cia402 import PDO
+from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gantry.base import Gantry, MotionLimits, Pose
 from drivers.health import Health, HealthState
@@ -124,7 +125,7 @@ class Canopen402Gantry(Gantry):
         self.bad_frames = 0
         self._exec = ThreadPoolExecutor(1, thread_name_prefix="canopen-sdo")
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._changed = asyncio.Event()
+        self._changes = Changes()
         self._fault: DeviceError | None = None
         self._state, self._detail = HealthState.OFFLINE, "not connected"
         self._homed = False
@@ -182,8 +183,7 @@ class Canopen402Gantry(Gantry):
             raise DeviceLost(a.device, f"cannot send RPDO: {e}") from e
 
     def _wake(self) -> None:
-        self._changed.set()
-        self._changed = asyncio.Event()
+        self._changes.wake()
 
     def _set_fault(self, err: DeviceError) -> None:
         if self._fault is None:
@@ -198,20 +198,13 @@ class Canopen402Gantry(Gantry):
 
     async def _wait(self, pred: Callable[[], bool], timeout: float, what: str,
                     device: str | None = None, stops: int | None = None) -> None:
-        assert self._loop is not None
-        deadline = self._loop.time() + timeout
-        while True:
+        def check() -> None:
             self._check()
             if stops is not None and self._stops != stops:
                 raise DeviceError(self.name, f"{what}: stopped by stop()")
-            if pred():
-                return
-            left = deadline - self._loop.time()
-            if left <= 0:
-                raise DeviceTimeout(device or self.name, f"{what}: not done within {timeout} s")
-            ev = self._changed
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(ev.wait(), min(left, 0.05))
+
+        await self._changes.until(pred, timeout, device=device or self.name, what=what,
+                                  check=check)
 
     # -- frames from the notifier thread ------------------------------------------------
     def _subscribe(self, a: _Axis) -> None:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import serial
 
+from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gantry.base import Gantry, MotionLimits, Pose
 from drivers.health import Health, HealthState
@@ -107,7 +108,7 @@ class GrblGantry(Gantry):
         self._cmd_lock = asyncio.Lock()
         self._status: Status | None = None
         self._status_at = 0.0
-        self._changed = asyncio.Event()
+        self._changes = Changes()
         self._fault: DeviceError | None = None
         self._state, self._detail = HealthState.OFFLINE, "not connected"
         self._homed = False
@@ -164,8 +165,7 @@ class GrblGantry(Gantry):
 
     # -- incoming ------------------------------------------------------------------------
     def _wake(self) -> None:
-        self._changed.set()
-        self._changed = asyncio.Event()
+        self._changes.wake()
 
     def _set_fault(self, err: DeviceError) -> None:
         if self._fault is None:
@@ -249,20 +249,12 @@ class GrblGantry(Gantry):
             raise type(self._fault)(self._fault.device, self._fault.message)
 
     async def _wait(self, pred, timeout: float, what: str, stops: int | None = None) -> None:
-        assert self._loop is not None
-        deadline = self._loop.time() + timeout
-        while True:
+        def check() -> None:
             self._check()
             if stops is not None and stops != self._stops:
                 raise DeviceError(self.name, f"{what}: stopped by stop()")
-            if pred():
-                return
-            left = deadline - self._loop.time()
-            if left <= 0:
-                raise DeviceTimeout(self.name, f"{what}: not done within {timeout} s")
-            ev = self._changed
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(ev.wait(), min(left, 0.05))
+
+        await self._changes.until(pred, timeout, device=self.name, what=what, check=check)
 
     async def _fresh_status(self, timeout: float = 0.5) -> Status:
         t0 = time.monotonic()

@@ -23,7 +23,8 @@ import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1, open_network
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
+from drivers.changes import Changes
+from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
 from drivers.gripper.base import Gripper
 from drivers.gripper.settle import Settle
 from drivers.health import Health, HealthState
@@ -53,7 +54,7 @@ class Canopen401Gripper(Gripper):
         self._sensed: float | None = None
         self._sensed_at = 0.0
         self._settle: Settle | None = None
-        self._changed = asyncio.Event()
+        self._changes = Changes()
         self._hb_period = 0.05
         self._last_hb = 0.0
         self._fault: DeviceError | None = None
@@ -114,8 +115,7 @@ class Canopen401Gripper(Gripper):
         self._sensed, self._sensed_at = v, time.monotonic()
         if self._settle is not None:
             self._settle.add(self._loop.time(), v)
-        self._changed.set()
-        self._changed = asyncio.Event()
+        self._changes.wake()
 
     async def _watchdog(self) -> None:
         while True:
@@ -128,24 +128,14 @@ class Canopen401Gripper(Gripper):
                                                         f" (limit {limit * 1e3:.0f} ms)")
                     log.error("%s", self._fault)
                     self._state, self._detail = HealthState.FAULT, str(self._fault)
-                    self._changed.set()
+                    self._changes.wake()
 
     def _check(self) -> None:
         if self._fault is not None:
             raise type(self._fault)(self._fault.device, self._fault.message)
 
     async def _wait(self, pred, timeout: float, what: str) -> None:
-        deadline = self._loop.time() + timeout
-        while True:
-            self._check()
-            if pred():
-                return
-            left = deadline - self._loop.time()
-            if left <= 0:
-                raise DeviceTimeout(self.name, f"{what}: not done within {timeout} s")
-            ev = self._changed
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(ev.wait(), min(left, 0.05))
+        await self._changes.until(pred, timeout, device=self.name, what=what, check=self._check)
 
     # -- Gripper --------------------------------------------------------------------------
     async def set_opening(self, opening: float, timeout: float = 2.0) -> float:

@@ -209,6 +209,7 @@ class Picker:
         # gantry z is the closed-tip height; at contact the tips (opening w)
         # sit at the handle height
         z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
+
         async def approach():
             # the fingers open while the gantry travels at the safe height
             if here.z < s.safe_z - 1e-3:
@@ -281,10 +282,3 @@ class Picker:
         self._opening.add_done_callback(_log_release_error)
         await self.clock.sleep(self.s.release_dwell)
         return lowest < self.s.slip_opening
-
-    async def release_and_park(self, park: tuple[float, float, float]) -> None:
-        """Open the gripper above the belt and go to the park pose."""
-        p = await self.gantry.pose()
-        if p.z < self.s.safe_z:
-            await self._move(Pose(p.x, p.y, self.s.safe_z, p.yaw))
-        await self._move(Pose(park[0], park[1], park[2], 0.0))

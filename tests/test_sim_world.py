@@ -245,3 +245,19 @@ def test_a_held_thin_stick_reads_its_thickness_not_closed():
     _go(w, z=0.4)
     assert w.held_object() == b
     assert w.gripper_opening() == pytest.approx(0.015, abs=0.004)
+
+
+def test_pile_on_belt_keeps_every_object_of_the_drop_on_the_belt():
+    # the collapsing 80-object pile spills objects off the belt and into the
+    # chute before any pick; an experiment that counts the pile starts clean
+    from drivers.sim.config import WorldConfig
+
+    spilled = World(seed=0)
+    assert spilled.count_where().get("floor", 0) + spilled.count_where().get("in_chute", 0) > 0
+    spilled.close()
+    w = World(WorldConfig(pile_on_belt=True), seed=0)
+    where = w.count_where()
+    assert set(where) <= {"working", "upstream"} and sum(where.values()) == 80, where
+    assert w.chute_count == 0
+    assert all(g["in_chute"] == 0 and g["lost"] == 0 for g in w.ground_truth().values())
+    w.close()

@@ -6,7 +6,8 @@ remains it advances a short distance. Training every 10 s (of simulated
 time) from the beginning, or from a warm start (``--warm-start DB``, e.g. a
 learning-curve run's attempt store, as the paper's run followed an initial
 learning period). The merry-go-round is off: what reaches the chute stays
-there. Ends when the belt has carried the whole pile through the working
+there; and the pile starts wholly on the belt (``sim.world.pile_on_belt``:
+what the collapsing drop spills is dropped again). Ends when the belt has carried the whole pile through the working
 area, or at the time limit.
 
 Counts by ground truth: objects in the chute, lost (off the belt, on the
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
 
         shutil.rmtree(state)
     extra = {"cell": {"mode": "clean", "max_picks": 0},
-             "sim": {"objects": objects, "world": {"return_delay": 1e9}},
+             "sim": {"objects": objects, "world": {"return_delay": 1e9, "pile_on_belt": True}},
              "learning": {"schedule": "interval", "interval": 10.0, "lockstep": True}}
     if args.quick:
         extra["learning"].update(min_samples=10, min_per_class=2)
@@ -120,12 +121,15 @@ def main(argv=None) -> int:
     world = sup.devices.world if sup.devices else None
     counts = {"in_chute": 0, "lost": 0, "left": objects}
     by_kind: dict[str, dict[str, int]] = {}
+    lost_where: dict[str, int] = {}
     if world is not None:
         classes = {"in_chute": ("in_chute",), "lost": ("lost", "floor", "downstream"),
                    "left": ("working", "upstream", "held")}
         gt = list(world.ground_truth().values())
         counts = {c: sum(o["where"] in ws for o in gt) for c, ws in classes.items()}
         for o in gt:
+            if o["where"] in classes["lost"]:     # floor: off the belt's sides
+                lost_where[o["where"]] = lost_where.get(o["where"], 0) + 1
             k = by_kind.setdefault(o["kind"], dict.fromkeys(classes, 0))
             for c, ws in classes.items():
                 k[c] += o["where"] in ws
@@ -146,6 +150,7 @@ def main(argv=None) -> int:
         "sim_s": round(sup.devices.clock.now(), 1) if sup.devices else None,
         "wall_s": round(wall, 1), "png": str(png) if hms else None,
         "by_kind": dict(sorted(by_kind.items())),
+        "lost_where": lost_where,
     }
     print(f"objects {objects}: in chute {counts['in_chute']}, lost {counts['lost']}, "
           f"left {counts['left']}; attempts {len(rows)}, success "

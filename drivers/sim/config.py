@@ -83,6 +83,9 @@ class WorldConfig:
     iterations; return_delay: merry-go-round delay (s) before a thrown or
     fallen object comes back upstream; pile_region: ((x0, x1), (y0, y1)) where
     the initial pile is dropped; settle_s: simulated settling time after the drop;
+    pile_on_belt: re-drop what the initial drop spilled off the belt or out of
+    the working area until every object lies in it (counters then start at 0),
+    for experiments that count the pile;
     freeze_distance: objects at rest this far (m) from the gripper tip are made
     static while the belt stands (0 = off), a measured speed lever.
     """
@@ -101,6 +104,7 @@ class WorldConfig:
     freeze_distance: float = 0.45
     pile_region: tuple[tuple[float, float], tuple[float, float]] = ((0.25, 1.25), (0.2, 0.8))
     settle_s: float = 1.5
+    pile_on_belt: bool = False
     gui: bool = False
 
     def __post_init__(self) -> None:

@@ -173,6 +173,8 @@ class World:
         self._drop_pile(specs)
         if specs and cfg.settle_s > 0:
             self.step(cfg.settle_s)
+            if cfg.pile_on_belt:
+                self._redrop_spilled()
 
     # ------------------------------------------------------------------ build
     def _limits_dict(self) -> dict[str, tuple[float, float]]:
@@ -358,6 +360,32 @@ class World:
             body = self._create_body(spec, (float(xy[0]), float(xy[1]), z), orn)
             self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
             boxes.append((float(xy[0]), float(xy[1]), r, z - r, z + r))
+
+    def _redrop_spilled(self, rounds: int = 6) -> None:
+        """Drop again, from 0.3-0.45 m over the pile region, every object the
+        initial drop spilled (off the belt, into the chute, out of the working
+        area), until none is; then zero the counters. A tall pile collapsing
+        spilled 5-13 of 80 objects on seeds 0-2."""
+        pb, rng = self._pb, self._rng_drop
+        (x0, x1), (y0, y1) = self.config.pile_region
+        for _ in range(rounds):
+            self.step(1.0)            # let the last spills land and be counted
+            spilled = [o for o in self._objs.values() if o.where not in ("working", "upstream")]
+            if not spilled:
+                break
+            for o in spilled:
+                pos = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)),
+                       float(rng.uniform(0.3, 0.45)))
+                orn = random_orientation(rng, flat=o.spec.kind in ("sheet", "wood", "metal"))
+                pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
+                pb.resetBasePositionAndOrientation(o.body, pos, orn)
+                pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+                o.where, o.parked_until = "working", None
+            self.step(self.config.settle_s)
+        for o in self._objs.values():
+            o.in_chute = o.lost = o.returned = 0
+        self.chute_count = 0
 
     def add_object(self, spec: WasteSpec, pos, yaw: float = 0.0) -> int:
         """Place one object (for tests and experiments); returns its id."""

@@ -7,8 +7,8 @@ time) from the beginning, or from a warm start (``--warm-start DB``, e.g. a
 learning-curve run's attempt store, as the paper's run followed an initial
 learning period). The merry-go-round is off: what reaches the chute stays
 there; and the pile starts wholly on the belt (``sim.world.pile_on_belt``:
-what the collapsing drop spills is dropped again). Ends when the belt has carried the whole pile through the working
-area, or at the time limit.
+what the collapsing drop spills is dropped again). Ends when the belt has
+carried the whole pile through the working area, or at the time limit.
 
 Counts by ground truth: objects in the chute, lost (off the belt, on the
 floor or carried downstream past the working area), left (still upstream or

@@ -366,7 +366,7 @@ class World:
         initial drop spilled (off the belt, into the chute, out of the working
         area), until none is; then zero the counters. A tall pile collapsing
         spilled 5-13 of 80 objects on seeds 0-2."""
-        pb, rng = self._pb, self._rng_drop
+        rng = self._rng_drop
         (x0, x1), (y0, y1) = self.config.pile_region
         for _ in range(rounds):
             self.step(1.0)            # let the last spills land and be counted
@@ -376,12 +376,7 @@ class World:
             for o in spilled:
                 pos = (float(rng.uniform(x0, x1)), float(rng.uniform(y0, y1)),
                        float(rng.uniform(0.3, 0.45)))
-                orn = random_orientation(rng, flat=o.spec.kind in ("sheet", "wood", "metal"))
-                pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
-                pb.resetBasePositionAndOrientation(o.body, pos, orn)
-                pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
-                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
-                o.where, o.parked_until = "working", None
+                self._unpark(o, pos, "working")
             self.step(self.config.settle_s)
         for o in self._objs.values():
             o.in_chute = o.lost = o.returned = 0
@@ -420,16 +415,21 @@ class World:
         pos = (float(rng.uniform(b.x_start + 0.25, b.work_x0 - 0.25)),
                float(rng.uniform(b.y_min + 0.15, b.y_max - 0.15)),
                float(rng.uniform(0.2, 0.35)))
-        orn = random_orientation(rng, flat=o.spec.kind in ("sheet", "wood", "metal"))
+        self._unpark(o, pos, "upstream")
+        o.returned += 1
+
+    def _unpark(self, o: _Obj, pos: tuple[float, float, float], where: str) -> None:
+        """Put a parked object back into the world at ``pos`` (random
+        orientation, at rest, awake)."""
+        orn = random_orientation(self._rng_drop, flat=o.spec.kind in ("sheet", "wood", "metal"))
         pb = self._pb
         pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
         pb.resetBasePositionAndOrientation(o.body, pos, orn)
         pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
         # a parked body sleeps; giving it its mass back does not wake it, and
-        # a sleeping body would hang in the air upstream forever
+        # a sleeping body would hang in the air forever
         pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
-        o.where, o.parked_until = "upstream", None
-        o.returned += 1
+        o.where, o.parked_until = where, None
 
     def clear_belt(self, hold: bool = True) -> None:
         """Test helper: take every object off the belt (as if the belt ran

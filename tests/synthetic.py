@@ -155,7 +155,14 @@ def render_boxes(
     quantisation to ``quantum`` m, then a ``dropout`` fraction of pixels set to 0.
     """
     t = cast(boxes, camera.centre, camera.rays())
-    depth = np.where(np.isfinite(t), t, 0.0).reshape(camera.shape)
+    return _depth_image(t, camera.shape, noise_rng, sigma_coeff, quantum, dropout)
+
+
+def _depth_image(t, shape, noise_rng, sigma_coeff: float, quantum: float,
+                 dropout: float = 0.0) -> np.ndarray:
+    """Ray distances ``t`` (inf = no hit) -> depth image float32, with the
+    noise, quantisation and dropout of ``render_boxes``."""
+    depth = np.where(np.isfinite(t), t, 0.0).reshape(shape)
     if noise_rng is not None:
         valid = depth > 0
         depth = depth + noise_rng.normal(0.0, 1.0, depth.shape) * sigma_coeff * depth ** 2
@@ -282,11 +289,4 @@ def render_scene(
     t = cast(boxes, camera.centre, d)
     for s in spheres:
         t = np.minimum(t, _sphere_hits(s, camera.centre, d))
-    depth = np.where(np.isfinite(t), t, 0.0).reshape(camera.shape)
-    if noise_rng is not None:
-        valid = depth > 0
-        depth = depth + noise_rng.normal(0.0, 1.0, depth.shape) * sigma_coeff * depth ** 2
-        if quantum > 0:
-            depth = np.round(depth / quantum) * quantum
-        depth = np.where(valid, depth, 0.0)
-    return depth.astype(np.float32)
+    return _depth_image(t, camera.shape, noise_rng, sigma_coeff, quantum)

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 
 import pytest
-from realtime import aio
+from realtime import aio, running
 
 from drivers.emulators.cia402 import Cia402Gantry
 from drivers.emulators.modbus_plc import ModbusPlcEmulator
@@ -33,14 +32,8 @@ def world():
                     (0.08, 0.08, 0.06))
     w.add_object(box, (0.7, 0.5, 0.031))
     w.step(0.3)
-    stop = threading.Event()
-    t = threading.Thread(target=w.run_realtime, args=(stop,), daemon=True)
-    t.start()
-    try:
+    with running(w):
         yield w
-    finally:
-        stop.set()
-        t.join(5)
 
 
 @aio

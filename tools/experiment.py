@@ -57,9 +57,6 @@ class Scorer:
     _released_by: dict = field(default_factory=dict)
     _t_seen: float = -1.0
 
-    def chute_total(self, world) -> int:
-        return sum(o["in_chute"] for o in world.ground_truth().values())
-
     def __call__(self, sup, res) -> None:
         world = sup.devices.world
         if self.keep_heightmaps and res.plan is not None:

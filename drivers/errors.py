@@ -26,3 +26,8 @@ class DeviceLost(DeviceError):
 
 class DeviceRefused(DeviceError):
     """A device refused a command (out of range, not homed, e-stopped)."""
+
+
+class DeviceLatched(DeviceRefused):
+    """A motion request refused because the device's stop is latched
+    (``drivers.latch``): nothing was sent; a reset must release it first."""

@@ -11,7 +11,7 @@ from realtime import aio, running
 from drivers.canopen import cia402
 from drivers.emulators.cia402 import Cia402Gantry
 from drivers.emulators.standin import KinematicCell
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
+from drivers.errors import DeviceError, DeviceFault, DeviceLatched, DeviceLost, DeviceRefused
 from drivers.gantry.base import Pose
 from drivers.gantry.canopen402 import Canopen402Gantry
 from drivers.health import HealthState
@@ -100,7 +100,10 @@ async def test_stop_interrupts_move(drives, cell, channel):
     with cell.lock:
         assert not cell.gantry.moving
         assert cell.gantry.position["x"] < 1.0
-    got = await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)   # a new move clears the halt
+    with pytest.raises(DeviceLatched, match=r"^gantry: move to .* refused: stop latched"):
+        await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)
+    g.release()
+    got = await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)   # released: a new move clears the halt
     assert got.x == pytest.approx(0.2, abs=2e-4)
     await g.close()
 

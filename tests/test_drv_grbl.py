@@ -9,7 +9,7 @@ from realtime import aio, running
 
 from drivers.emulators.grbl import GrblEmulator
 from drivers.emulators.standin import KinematicCell
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
+from drivers.errors import DeviceError, DeviceFault, DeviceLatched, DeviceLost, DeviceRefused
 from drivers.gantry.base import Pose
 from drivers.gantry.grbl import GrblGantry, parse_status
 from drivers.health import HealthState
@@ -81,6 +81,9 @@ async def test_stop_interrupts_move_and_keeps_position(grbl, cell):
     with cell.lock:
         assert not cell.gantry.moving and cell.gantry.position["x"] < 1.0
     assert g.homed                      # hold then reset: no ALARM:3
+    with pytest.raises(DeviceLatched, match=r"^gantry: move to .* refused: stop latched"):
+        await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)
+    g.release()
     got = await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)
     assert got.x == pytest.approx(0.2, abs=1e-4)
     await g.close()
@@ -88,7 +91,8 @@ async def test_stop_interrupts_move_and_keeps_position(grbl, cell):
 
 @aio
 async def test_alarm_and_error_become_typed_exceptions(grbl, cell):
-    g = GrblGantry(grbl.port)
+    # software travel wider than the controller's, to reach its own soft limit
+    g = GrblGantry(grbl.port, travel={"x": (-1, 5), "y": (-1, 5), "z": (-1, 5), "yaw": (-4, 4)})
     await g.connect()
     await g.home()
     with pytest.raises(DeviceFault, match=r"^gantry: error:20 unsupported"):

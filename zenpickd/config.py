@@ -7,6 +7,7 @@ radians) unless a key's name says otherwise.
 
 from __future__ import annotations
 
+import math
 import os
 import tomllib
 from pathlib import Path
@@ -74,6 +75,23 @@ class DeviceConfig(_Strict):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class TravelConfig(_Strict):
+    """Software travel limits, [min, max] per axis: m (yaw: rad), gantry frame."""
+
+    x: tuple[float, float] = (-0.2, 1.7)
+    y: tuple[float, float] = (-0.1, 1.5)
+    z: tuple[float, float] = (0.0, 0.8)
+    yaw: tuple[float, float] = (-3.141592653589793, 3.141592653589793)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TravelConfig:
+        for ax in ("x", "y", "z", "yaw"):
+            lo, hi = getattr(self, ax)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"travel.{ax} = [{lo}, {hi}]: need finite min < max")
+        return self
+
+
 class GantryConfig(DeviceConfig):
     v_xy: float = Field(default=2.0, gt=0.0)
     a_xy: float = Field(default=10.0, gt=0.0)
@@ -87,6 +105,8 @@ class GantryConfig(DeviceConfig):
     """Gantry (x, y, z) above the chute where objects are released."""
     park: tuple[float, float, float] = (0.75, 1.3, 0.6)
     home_timeout: float = Field(default=60.0, gt=0.0)
+    travel: TravelConfig = Field(default_factory=lambda: TravelConfig())
+    """Software travel limits per axis, checked before every move on every backend."""
 
 
 class SimConfig(_Strict):

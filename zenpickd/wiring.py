@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.clock import Clock, MonotonicClock
-from drivers.gantry.base import MotionLimits
+from drivers.gantry.base import MotionLimits, Travel
 from zenpickd.config import Config, ConfigError
 
 # backend name -> "module:Class" per device kind
@@ -54,6 +54,10 @@ class Devices:
     def items(self):
         return {"camera": self.camera, "gantry": self.gantry, "gripper": self.gripper,
                 "plc": self.plc}.items()
+
+
+def travel_of(cfg: Config) -> Travel:
+    return Travel(**cfg.gantry.travel.model_dump())
 
 
 def limits_of(cfg: Config) -> MotionLimits:
@@ -192,7 +196,7 @@ def build_devices(cfg: Config) -> Devices:
         clock = SimClock(world)  # lockstep: the world moves when awaited
     elif world is not None:
         emulators = start_emulators(cfg, world, options)  # the world runs in wall time
-    args = {"world": world, "limits": limits_of(cfg), "clock": clock}
+    args = {"world": world, "limits": limits_of(cfg), "clock": clock, "travel": travel_of(cfg)}
     built = {}
     try:
         for kind, dev in kinds.items():

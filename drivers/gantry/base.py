@@ -2,14 +2,26 @@
 
 Gantry frame: x along belt travel, y across the belt, z up with the belt
 surface at z = 0; yaw = angle of the gripper's closing direction from +x.
+
+The checks every backend shares live here, once (python-can's ``BusABC``
+shape): ``move_to`` and ``home`` refuse while the stop is latched, check
+the speed scale, the pose and the software travel limits, and that the
+gantry is homed, before they call a backend's ``_move_to`` / ``_home``.
+A backend writes those hooks and ``_halt``; nothing it sends can bypass
+the checks.
 """
 
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 
+from drivers.errors import DeviceRefused
 from drivers.health import Health
+from drivers.latch import Latching
+
+AXES = ("x", "y", "z", "yaw")
 
 
 @dataclass(frozen=True)
@@ -34,29 +46,116 @@ class MotionLimits:
     v_yaw: float = 6.0
     a_yaw: float = 30.0
 
+    def axis(self, ax: str) -> tuple[float, float]:
+        """(speed, acceleration) of axis ``ax``."""
+        return {"x": (self.v_xy, self.a_xy), "y": (self.v_xy, self.a_xy),
+                "z": (self.v_z, self.a_z), "yaw": (self.v_yaw, self.a_yaw)}[ax]
 
-class Gantry(abc.ABC):
+
+@dataclass(frozen=True)
+class Travel:
+    """Software travel limits per axis, (min, max) in m (yaw: rad), gantry frame."""
+
+    x: tuple[float, float] = (-0.2, 1.7)
+    y: tuple[float, float] = (-0.1, 1.5)
+    z: tuple[float, float] = (0.0, 0.8)
+    yaw: tuple[float, float] = (-math.pi, math.pi)
+
+    def __post_init__(self) -> None:
+        for ax in AXES:
+            lo, hi = (float(v) for v in getattr(self, ax))
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"travel.{ax} must be [min, max] with min < max, finite, "
+                                 f"got {getattr(self, ax)}")
+            object.__setattr__(self, ax, (lo, hi))
+
+    @classmethod
+    def of(cls, value: Travel | dict | None) -> Travel | None:
+        """A Travel from a Travel, a mapping axis -> (min, max) or None."""
+        if value is None or isinstance(value, Travel):
+            return value
+        return cls(**{ax: tuple(v) for ax, v in dict(value).items()})
+
+    def violation(self, pose: Pose) -> tuple[str, float, float, float] | None:
+        """The first axis of ``pose`` outside travel as (axis, value, min, max), or None."""
+        for ax, v in zip(AXES, pose.as_tuple(), strict=True):
+            lo, hi = getattr(self, ax)
+            if not lo <= v <= hi:
+                return ax, v, lo, hi
+        return None
+
+    def contains(self, pose: Pose) -> bool:
+        return self.violation(pose) is None
+
+
+class Gantry(Latching, abc.ABC):
+    """A 4-axis gantry. Backends set ``name``, ``limits`` and ``travel`` and
+    implement ``connect``, ``_home``, ``_move_to``, ``_halt``, ``pose``,
+    ``homed`` and ``health``."""
+
     name: str = "gantry"
+    limits: MotionLimits = MotionLimits()
+    travel: Travel | None = None
+    """Software travel limits; None only for a backend whose device enforces its
+    own (every backend in this project sets one)."""
 
     @abc.abstractmethod
     async def connect(self) -> None: ...
 
-    @abc.abstractmethod
-    async def home(self, timeout: float = 60.0) -> None:
-        """Home all axes; required before moves (DeviceRefused otherwise)."""
+    async def reset(self, timeout: float = 5.0) -> None:
+        """Clear a device fault (reconnect, re-enable); keeps the latch."""
+        await self.connect()
 
-    @abc.abstractmethod
+    # -- the shared contract -------------------------------------------------------
+    def check_target(self, pose: Pose) -> None:
+        """Refuse a pose that is not finite (ValueError) or outside travel
+        (DeviceRefused naming the axis, the target and the limit)."""
+        if not all(math.isfinite(v) for v in pose.as_tuple()):
+            raise ValueError(f"{self.name}: pose must be finite, got {pose}")
+        bad = self.travel.violation(pose) if self.travel is not None else None
+        if bad is not None:
+            ax, v, lo, hi = bad
+            unit = "rad" if ax == "yaw" else "m"
+            raise DeviceRefused(f"{self.name}.{ax}", f"target {ax}={v:.4g} {unit} outside "
+                                                     f"travel [{lo:.4g}, {hi:.4g}] {unit}")
+
+    def reachable(self, pose: Pose) -> bool:
+        """True if ``pose`` is finite and inside travel (nothing is sent)."""
+        try:
+            self.check_target(pose)
+        except (ValueError, DeviceRefused):
+            return False
+        return True
+
+    async def home(self, timeout: float = 60.0) -> None:
+        """Home all axes; required before moves. Refused while latched."""
+        self.latch.check("homing")
+        await self._home(timeout)
+
     async def move_to(self, pose: Pose, speed: float = 1.0, timeout: float = 10.0) -> Pose:
         """Move and wait until the move completes; returns the reached pose.
 
-        ``speed`` scales the configured limits (0 < speed <= 1). Raises
-        DeviceTimeout if not done within ``timeout`` seconds, DeviceFault on
-        a drive fault; ``stop()`` from another task ends it with DeviceError.
+        ``speed`` scales the configured limits (0 < speed <= 1, ValueError
+        otherwise). Refused before anything is sent while latched
+        (DeviceLatched), outside travel or unhomed (DeviceRefused). Raises
+        DeviceTimeout if not done within ``timeout`` s, DeviceFault on a
+        drive fault; ``stop()`` from another task ends it with DeviceError.
         """
+        self.latch.check(f"move to {pose}")
+        if not (isinstance(speed, int | float) and 0.0 < speed <= 1.0):
+            raise ValueError(f"{self.name}: speed scale must be in (0, 1], got {speed}")
+        self.check_target(pose)
+        if not self.homed:
+            raise DeviceRefused(self.name, "not homed: call home() first")
+        return await self._move_to(pose, float(speed), timeout)
+
+    # -- backend hooks ---------------------------------------------------------------
+    @abc.abstractmethod
+    async def _home(self, timeout: float) -> None: ...
 
     @abc.abstractmethod
-    async def stop(self) -> None:
-        """Stop all motion now (idempotent, safe to call in any state)."""
+    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
+        """Send the checked move and wait for it (see ``move_to``)."""
 
     @abc.abstractmethod
     async def pose(self) -> Pose: ...
@@ -68,5 +167,5 @@ class Gantry(abc.ABC):
     @abc.abstractmethod
     def health(self) -> Health: ...
 
-    async def close(self) -> None:  # noqa: B027 - optional
+    async def close(self) -> None:
         """Release the device."""

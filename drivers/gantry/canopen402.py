@@ -27,7 +27,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import struct
 import time
 from collections.abc import Callable
@@ -41,7 +40,7 @@ from drivers.canopen import AXIS_EDS, EMCY, HEARTBEAT, RPDO1, TPDO1, cia402, ope
 from drivers.canopen.cia402 import PDO
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
-from drivers.gantry.base import Gantry, MotionLimits, Pose
+from drivers.gantry.base import Gantry, MotionLimits, Pose, Travel
 from drivers.health import Health, HealthState
 from drivers.link import Backoff
 
@@ -96,7 +95,8 @@ class Canopen402Gantry(Gantry):
 
     def __init__(self, axes: dict[str, AxisConfig] | None = None, interface: str = "socketcan",
                  channel: str = "can0", bitrate: int | None = 500_000,
-                 limits: MotionLimits | None = None, host_node_id: int = 0x7F,
+                 limits: MotionLimits | None = None, travel: Travel | dict | None = None,
+                 host_node_id: int = 0x7F,
                  sdo_timeout: float = 0.3, sdo_retries: int = 2, lost_max: float = 0.15,
                  host_heartbeat: float = 0.05, deadman: float = 0.2,
                  drive_heartbeat: float | None = None,
@@ -115,6 +115,7 @@ class Canopen402Gantry(Gantry):
         if bitrate is not None and interface != "virtual":
             self.bus["bitrate"] = bitrate
         self.limits = limits or MotionLimits()
+        self.travel = Travel.of(travel) or Travel()
         self.host_node_id = host_node_id
         self.sdo_timeout, self.sdo_retries = sdo_timeout, sdo_retries
         self.lost_max, self.host_heartbeat, self.deadman = lost_max, host_heartbeat, deadman
@@ -129,7 +130,6 @@ class Canopen402Gantry(Gantry):
         self._fault: DeviceError | None = None
         self._state, self._detail = HealthState.OFFLINE, "not connected"
         self._homed = False
-        self._stops = 0
         self._speed: float | None = None
         self._tasks: list[asyncio.Task] = []
         self._backoff = Backoff(first=0.1, cap=2.0)
@@ -200,7 +200,7 @@ class Canopen402Gantry(Gantry):
                     device: str | None = None, stops: int | None = None) -> None:
         def check() -> None:
             self._check()
-            if stops is not None and self._stops != stops:
+            if stops is not None and self.stop_count != stops:
                 raise DeviceError(self.name, f"{what}: stopped by stop()")
 
         await self._changes.until(pred, timeout, device=device or self.name, what=what,
@@ -372,9 +372,9 @@ class Canopen402Gantry(Gantry):
         if self._state not in (HealthState.OK, HealthState.DEGRADED):
             raise DeviceLost(self.name, f"not connected ({self._detail})")
 
-    async def home(self, timeout: float = 60.0) -> None:
+    async def _home(self, timeout: float) -> None:
         self._ready()
-        stops = self._stops
+        stops = self.stop_count
         assert self._loop is not None
         deadline = self._loop.time() + timeout
         self._homed = False
@@ -399,16 +399,10 @@ class Canopen402Gantry(Gantry):
                         await self._write(a, 0x6060, cia402.MODE_PROFILE_POSITION)
         self._homed = True
 
-    async def move_to(self, pose: Pose, speed: float = 1.0, timeout: float = 10.0) -> Pose:
-        if not 0.0 < speed <= 1.0:
-            raise ValueError(f"speed scale must be in (0, 1], got {speed}")
-        values = dict(zip(AXES, pose.as_tuple()))
-        if not all(math.isfinite(v) for v in values.values()):
-            raise ValueError(f"pose must be finite, got {pose}")
+    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
+        values = dict(zip(AXES, pose.as_tuple(), strict=True))
         self._ready()
-        if not self._homed:
-            raise DeviceRefused(self.name, "not homed: call home() first")
-        stops = self._stops
+        stops = self.stop_count
         await self._set_speed(speed)
         targets = {ax: round(values[ax] / self.axes[ax].cfg.scale) for ax in AXES}
         run = cia402.ENABLE_OPERATION | cia402.CW_CHANGE_IMMEDIATELY
@@ -429,12 +423,11 @@ class Canopen402Gantry(Gantry):
                            for a in self.axes.values())
             await self._wait(done, timeout, f"move to {pose}", stops=stops)
         except DeviceTimeout:
-            await self.stop()
+            await self._halt()
             raise
         return self._pose()
 
-    async def stop(self) -> None:
-        self._stops += 1
+    async def _halt(self) -> None:
         if self.network is not None:
             for a in self.axes.values():
                 with contextlib.suppress(DeviceError):
@@ -464,7 +457,7 @@ class Canopen402Gantry(Gantry):
                 await t
         self._tasks.clear()
         if self.network is not None:
-            await self.stop()
+            await self._halt()
             net, self.network = self.network, None
             await asyncio.get_running_loop().run_in_executor(self._exec, net.disconnect)
         self._exec.shutdown(wait=False)

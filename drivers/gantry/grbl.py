@@ -24,7 +24,6 @@ import asyncio
 import contextlib
 import errno
 import logging
-import math
 import re
 import threading
 import time
@@ -34,7 +33,7 @@ import serial
 
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
-from drivers.gantry.base import Gantry, MotionLimits, Pose
+from drivers.gantry.base import Gantry, MotionLimits, Pose, Travel
 from drivers.health import Health, HealthState
 from drivers.link import Backoff
 
@@ -92,11 +91,13 @@ def parse_status(line: str) -> Status | None:
 
 class GrblGantry(Gantry):
     def __init__(self, port: str, baudrate: int = 115200, limits: MotionLimits | None = None,
+                 travel: Travel | dict | None = None,
                  poll: float = 0.04, lost_after: float = 0.15, reply_timeout: float = 0.5,
                  tolerance: float = 2e-5, yaw_tolerance: float = 1e-4,
                  name: str = "gantry") -> None:
         self.name, self.port, self.baudrate = name, port, baudrate
         self.limits = limits or MotionLimits()
+        self.travel = Travel.of(travel) or Travel()
         self.poll, self.lost_after, self.reply_timeout = poll, lost_after, reply_timeout
         self.tolerance, self.yaw_tolerance = tolerance, yaw_tolerance
         self.bad_lines = 0
@@ -112,7 +113,6 @@ class GrblGantry(Gantry):
         self._fault: DeviceError | None = None
         self._state, self._detail = HealthState.OFFLINE, "not connected"
         self._homed = False
-        self._stops = 0
         self._banner = asyncio.Event()
         self._poller: asyncio.Task | None = None
         self._backoff = Backoff(first=0.1, cap=2.0)
@@ -251,7 +251,7 @@ class GrblGantry(Gantry):
     async def _wait(self, pred, timeout: float, what: str, stops: int | None = None) -> None:
         def check() -> None:
             self._check()
-            if stops is not None and stops != self._stops:
+            if stops is not None and stops != self.stop_count:
                 raise DeviceError(self.name, f"{what}: stopped by stop()")
 
         await self._changes.until(pred, timeout, device=self.name, what=what, check=check)
@@ -315,7 +315,7 @@ class GrblGantry(Gantry):
         self._fault = None
         await self.connect(timeout)
 
-    async def home(self, timeout: float = 60.0) -> None:
+    async def _home(self, timeout: float) -> None:
         self._ready()
         self._homed = False
         await self._command("$H", timeout=timeout)
@@ -328,15 +328,9 @@ class GrblGantry(Gantry):
         if self._state not in (HealthState.OK, HealthState.DEGRADED):
             raise DeviceLost(self.name, f"not connected ({self._detail})")
 
-    async def move_to(self, pose: Pose, speed: float = 1.0, timeout: float = 10.0) -> Pose:
-        if not 0.0 < speed <= 1.0:
-            raise ValueError(f"speed scale must be in (0, 1], got {speed}")
-        if not all(math.isfinite(v) for v in pose.as_tuple()):
-            raise ValueError(f"pose must be finite, got {pose}")
+    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
         self._ready()
-        if not self._homed:
-            raise DeviceRefused(self.name, "not homed: call home() first")
-        stops = self._stops
+        stops = self.stop_count
         feed = speed * self.limits.v_xy * 60000.0
         line = (f"G1X{pose.x * 1000:.3f}Y{pose.y * 1000:.3f}Z{pose.z * 1000:.3f}"
                 f"A{pose.yaw * RAD:.3f}F{feed:.0f}")
@@ -347,7 +341,7 @@ class GrblGantry(Gantry):
             st = self._status
             if st is None or self._status_at <= t0:
                 return False
-            if st.state == "Hold" and stops == self._stops:
+            if st.state == "Hold" and stops == self.stop_count:
                 raise DeviceFault(self.name, "feed hold (controller watchdog or hold button)")
             tol = (self.tolerance,) * 3 + (self.yaw_tolerance,)
             near = all(abs(a - b) <= t for a, b, t in zip(st.pose.as_tuple(), pose.as_tuple(), tol))
@@ -355,13 +349,12 @@ class GrblGantry(Gantry):
         try:
             await self._wait(arrived, timeout, f"move to {pose}", stops=stops)
         except DeviceTimeout:
-            await self.stop()
+            await self._halt()
             raise
         return self._status.pose
 
-    async def stop(self) -> None:
+    async def _halt(self) -> None:
         """Feed hold; once held (or after 0.5 s) a soft reset flushes the planner."""
-        self._stops += 1
         self._wake()
         if self._ser is None:
             return

@@ -2,36 +2,34 @@
 
 from __future__ import annotations
 
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
-from drivers.gantry.base import Gantry, MotionLimits, Pose
+from drivers.errors import DeviceError, DeviceFault, DeviceLost
+from drivers.gantry.base import AXES, Gantry, MotionLimits, Pose, Travel
 from drivers.health import Health, HealthState
 from drivers.sim.lockstep import advance_until
-
-AXES = ("x", "y", "z", "yaw")
 
 
 class SimGantry(Gantry):
     """x, y, z, yaw of ``world.gantry``; an awaited move steps the world until done.
 
     ``limits`` (default: the world's) are written to the world's gantry model
-    like drive parameters. Travel limits come from ``world.config.travel``.
-    Timeouts are in simulated seconds.
+    like drive parameters. ``travel`` (default: ``world.config.travel``) are
+    the software limits the base class checks. Timeouts are in simulated
+    seconds. Homing moves to ``world.config.park`` (the homed pose).
     """
 
-    def __init__(self, world, limits: MotionLimits | None = None, name: str = "gantry") -> None:
+    def __init__(self, world, limits: MotionLimits | None = None,
+                 travel: Travel | dict | None = None, name: str = "gantry") -> None:
         self.world = world
         self.name = name
         self.limits = limits or world.config.limits
+        self.travel = Travel.of(travel) or Travel.of(world.config.travel)
         self._connected = False
         self._homed = False
-        self._stopped = 0
-        self._fault = ""
 
     async def connect(self) -> None:
         lim = self.limits
         with self.world.lock:
-            self.world.gantry.limits = {"x": (lim.v_xy, lim.a_xy), "y": (lim.v_xy, lim.a_xy),
-                                        "z": (lim.v_z, lim.a_z), "yaw": (lim.v_yaw, lim.a_yaw)}
+            self.world.gantry.limits = {ax: lim.axis(ax) for ax in AXES}
         self._connected = True
 
     def _check_ready(self) -> None:
@@ -40,37 +38,28 @@ class SimGantry(Gantry):
         if self.world.estop:
             raise DeviceFault(self.name, "e-stop active")
 
-    async def home(self, timeout: float = 60.0) -> None:
+    async def _home(self, timeout: float) -> None:
         self._check_ready()
-        park = self.world.config.park
         self._homed = True
         try:
-            await self.move_to(park, 1.0, timeout)
+            await self._run(self.world.config.park, 1.0, timeout)
         except DeviceError:
             self._homed = False
             raise
 
-    async def move_to(self, pose: Pose, speed: float = 1.0, timeout: float = 10.0) -> Pose:
+    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
         self._check_ready()
-        if not self._homed:
-            raise DeviceRefused(self.name, "not homed (call home() first)")
-        if not 0.0 < speed <= 1.0:
-            raise DeviceRefused(self.name, f"speed scale {speed} not in (0, 1]")
+        return await self._run(pose, speed, timeout)
+
+    async def _run(self, pose: Pose, speed: float, timeout: float) -> Pose:
         target = dict(zip(AXES, pose.as_tuple(), strict=True))
-        for ax, v in target.items():
-            lo, hi = self.world.config.travel[ax]
-            if not lo <= v <= hi:
-                unit = "rad" if ax == "yaw" else "m"
-                raise DeviceRefused(
-                    f"{self.name}.{ax}",
-                    f"target {ax}={v:.4g} {unit} outside travel [{lo:.4g}, {hi:.4g}]")
-        stops = self._stopped
+        stops = self.stop_count
         w = self.world
         with w.lock:
             w.gantry.command(target, speed)
 
         def done() -> bool:
-            return not w.gantry.moving or w.estop or self._stopped != stops
+            return not w.gantry.moving or w.estop or self.stop_count != stops
 
         try:
             await advance_until(w, done, timeout, self.name, f"move to {pose}")
@@ -80,12 +69,11 @@ class SimGantry(Gantry):
             raise
         if w.estop:
             raise DeviceFault(self.name, "e-stop active")
-        if self._stopped != stops:
-            raise DeviceError(self.name, "move stopped")
+        if self.stop_count != stops:
+            raise DeviceError(self.name, f"move to {pose}: stopped ({self.latch.reason})")
         return await self.pose()
 
-    async def stop(self) -> None:
-        self._stopped += 1
+    async def _halt(self) -> None:
         with self.world.lock:
             self.world.gantry.halt()
 

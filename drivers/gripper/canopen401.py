@@ -138,9 +138,7 @@ class Canopen401Gripper(Gripper):
         await self._changes.until(pred, timeout, device=self.name, what=what, check=self._check)
 
     # -- Gripper --------------------------------------------------------------------------
-    async def set_opening(self, opening: float, timeout: float = 2.0) -> float:
-        if not 0.0 <= opening <= self.max_opening:
-            raise ValueError(f"opening must be in [0, {self.max_opening}] m, got {opening}")
+    async def _set_opening(self, opening: float, timeout: float) -> float:
         self._check()
         if self.network is None:
             raise DeviceLost(self.name, "not connected")

@@ -41,9 +41,7 @@ class PlcGripper(Gripper):
         except DeviceError as e:
             raise type(e)(self.name, f"via {e.device}: {e.message}") from e
 
-    async def set_opening(self, opening: float, timeout: float = 2.0) -> float:
-        if not 0.0 <= opening <= self.max_opening:
-            raise ValueError(f"opening must be in [0, {self.max_opening}] m, got {opening}")
+    async def _set_opening(self, opening: float, timeout: float) -> float:
         loop = asyncio.get_running_loop()
         await self._guard(self.plc.set_gripper(opening))
         s = Settle(opening, loop.time())

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.errors import DeviceLost, DeviceRefused
+from drivers.errors import DeviceLost
 from drivers.gripper.base import Gripper
 from drivers.health import Health, HealthState
 from drivers.sim.lockstep import advance, advance_until
@@ -19,17 +19,15 @@ class SimGripper(Gripper):
     def __init__(self, world, name: str = "gripper") -> None:
         self.world = world
         self.name = name
+        self.max_opening = world.config.gripper.geometry.max_opening
         self._connected = False
 
     async def connect(self) -> None:
         self._connected = True
 
-    async def set_opening(self, opening: float, timeout: float = 2.0) -> float:
+    async def _set_opening(self, opening: float, timeout: float) -> float:
         if not self._connected:
             raise DeviceLost(self.name, "not connected (call connect() first)")
-        mx = self.world.config.gripper.geometry.max_opening
-        if not 0.0 <= opening <= mx:
-            raise DeviceRefused(self.name, f"opening {opening:.4g} m outside [0, {mx:.4g}] m")
         w = self.world
         w.set_gripper_opening(opening)
         await advance(w, 2 * w.config.physics_dt)

@@ -1,24 +1,45 @@
-"""Cell PLC interface: belt, encoder, e-stop, chute counter, heartbeat."""
+"""Cell PLC interface: belt, encoder, e-stop, chute counter, heartbeat.
+
+``belt_run`` refuses while the stop is latched (``drivers.latch``) and
+checks the speed here, before a backend's ``_belt_run``; ``stop`` halts
+the belt and latches; ``belt_halt`` is always allowed.
+"""
 
 from __future__ import annotations
 
 import abc
+import math
 
 from drivers.health import Health
+from drivers.latch import Latching
 
 
-class Plc(abc.ABC):
+class Plc(Latching, abc.ABC):
     name: str = "plc"
+    max_belt_speed: float = 1.0
+    """The fastest belt speed the host may ask for (m/s)."""
 
     @abc.abstractmethod
     async def connect(self) -> None: ...
 
-    @abc.abstractmethod
     async def belt_run(self, speed: float) -> None:
-        """Run the belt at ``speed`` m/s (>= 0)."""
+        """Run the belt at ``speed`` m/s (0 <= speed <= max_belt_speed, ValueError
+        otherwise); DeviceLatched while the stop is latched."""
+        self.latch.check(f"belt run at {speed} m/s")
+        if not (isinstance(speed, int | float) and math.isfinite(speed)
+                and 0.0 <= speed <= self.max_belt_speed):
+            raise ValueError(f"{self.name}: belt speed must be in [0, {self.max_belt_speed}] "
+                             f"m/s, got {speed}")
+        await self._belt_run(float(speed))
+
+    @abc.abstractmethod
+    async def _belt_run(self, speed: float) -> None: ...
 
     @abc.abstractmethod
     async def belt_halt(self) -> None: ...
+
+    async def _halt(self) -> None:
+        await self.belt_halt()
 
     @abc.abstractmethod
     async def belt_position(self) -> float:
@@ -40,5 +61,5 @@ class Plc(abc.ABC):
     @abc.abstractmethod
     def health(self) -> Health: ...
 
-    async def close(self) -> None:  # noqa: B027 - optional
+    async def close(self) -> None:
         """Release the device."""

@@ -164,9 +164,7 @@ class ModbusPlc(Plc):
         await self._exchange(
             what, lambda c: c.write_registers(address, values, slave=self.unit))
 
-    async def belt_run(self, speed: float) -> None:
-        if not 0.0 <= speed <= self.max_belt_speed:
-            raise ValueError(f"belt speed must be in [0, {self.max_belt_speed}] m/s, got {speed}")
+    async def _belt_run(self, speed: float) -> None:
         self._hb = (self._hb + 1) & 0xFFFF
         sp = round(speed / R.BELT_SPEED_SP.scale)
         await self._write("belt run", R.COMMAND.address, [R.CMD_BELT_RUN, sp, self._hb])

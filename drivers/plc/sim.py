@@ -17,6 +17,7 @@ class SimPlc(Plc):
     def __init__(self, world, watchdog_s: float | None = 5.0, name: str = "plc") -> None:
         self.world = world
         self.name = name
+        self.max_belt_speed = world.config.belt.max_speed
         self.watchdog_s = watchdog_s
         self._connected = False
 
@@ -30,11 +31,8 @@ class SimPlc(Plc):
             self.world.feed_plc_watchdog()
         self._connected = True
 
-    async def belt_run(self, speed: float) -> None:
+    async def _belt_run(self, speed: float) -> None:
         self._check()
-        mx = self.world.config.belt.max_speed
-        if not 0.0 <= speed <= mx:
-            raise DeviceRefused(self.name, f"belt speed {speed:.4g} m/s outside [0, {mx:.4g}]")
         if self.world.estop:
             raise DeviceRefused(self.name, "belt run refused: e-stop active")
         self.world.feed_plc_watchdog()

@@ -76,6 +76,12 @@ class Latching(abc.ABC):
         self._stop_count += 1
         await self._halt()
 
+    async def halt(self) -> None:
+        """Stop motion now without latching: a request in progress ends with a
+        DeviceError, the next one is allowed (ending a job, not a fault)."""
+        self._stop_count += 1
+        await self._halt()
+
     def release(self) -> None:
         """Clear the latch (after a reset's checks); moves nothing."""
         self.latch.release()

@@ -102,7 +102,7 @@ async def run_calibration(
     x_range=(0.15, 1.35), y_range=(0.1, 0.9), z_range=(0.05, 0.35),
     clear: bool = True, settle: float = 0.3, frames: int = 2, max_rms: float = 0.005,
     radius: float = 0.025, offset: float | None = None, refine: int = 2,
-    min_clearance: float = 0.01,
+    min_clearance: float = 0.01, timeout: float = 10.0, fit_in=None,
 ) -> ProjectiveCalibration:
     """Calibrate camera to gantry with the calibration sphere; returns the fit
     and saves it to ``out_path``.
@@ -113,8 +113,10 @@ async def run_calibration(
     must stay ``min_clearance`` m above the belt. A gripper with
     ``mount_calibration_sphere`` (the sim) gets the sphere mounted here and
     taken off at the end; on a real cell the operator clips it on first.
-    park: where the gripper waits for the background frame (default: the pose
-    the gantry homes to, which must be outside the working area). frames:
+    park: where the gripper waits for the background frame, out of the
+    camera's view (the daemon passes ``gantry.park``; default: the pose the
+    gantry homes to). timeout: bound of each move (s). fit_in: an async
+    ``f(fn, *args)`` running the fit off the event loop (None: inline). frames:
     detections averaged per position; refine: ray refinements of the sphere
     centres (see ``fit_sphere_positions``); max_rms: the largest accepted RMS
     fit residual (m). Raises CalibrationError when the sphere is found at too
@@ -129,6 +131,11 @@ async def run_calibration(
             f"lowest sphere centre z {z_range[0]} m leaves its bottom "
             f"{z_range[0] - radius:.3f} m above the belt, need >= {min_clearance} m"
         )
+    targets = grid_positions(n, x_range, y_range, z_range)   # refuses a bad grid first
+
+    async def off_loop(fn):
+        return fn() if fit_in is None else await fit_in(fn)
+
     if not gantry.homed:
         await gantry.home()
     park = park or await gantry.pose()
@@ -142,20 +149,21 @@ async def run_calibration(
     try:
         if clear:
             await clear_belt(camera, plc, clock)
-        await gantry.move_to(park)
+        await gantry.move_to(park, timeout=timeout)
         await clock.sleep(settle)
         background = (await camera.capture()).depth
-        targets = grid_positions(n, x_range, y_range, z_range)
         surf, centres = [], []
         for i, (x, y, z) in enumerate(targets):
-            await gantry.move_to(Pose(float(x), float(y), float(z + offset), 0.0))
+            await gantry.move_to(Pose(float(x), float(y), float(z + offset), 0.0),
+                                 timeout=timeout)
             await clock.sleep(settle)
             await plc.heartbeat()
             seen = []
             for _ in range(frames):
+                depth = (await camera.capture()).depth
                 try:
-                    seen.append(detect_sphere((await camera.capture()).depth, background,
-                                              radius=radius))
+                    seen.append(await off_loop(
+                        lambda d=depth: detect_sphere(d, background, radius=radius)))
                 except CalibrationError as e:
                     log.warning("sphere not found", x=float(x), y=float(y), z=float(z),
                                 why=str(e))
@@ -166,15 +174,15 @@ async def run_calibration(
             if (i + 1) % 10 == 0 or i + 1 == len(targets):
                 log.info("calibration progress", visited=i + 1, of=len(targets),
                          found=len(surf))
-        await gantry.move_to(park)
+        await gantry.move_to(park, timeout=timeout)
     finally:
         unmount = getattr(gripper, "unmount_calibration_sphere", None)
         if unmount is not None:
             await unmount()
     if len(surf) < max(8, n // 2):
         raise CalibrationError(f"sphere found at only {len(surf)} of {n} positions")
-    calib = fit_sphere_positions(np.array(surf), np.array(centres), radius, refine=refine,
-                                 max_rms=max_rms)
+    args = (np.array(surf), np.array(centres), radius)
+    calib = await off_loop(lambda: fit_sphere_positions(*args, refine=refine, max_rms=max_rms))
     log.info("calibrated", positions=len(surf), rms_m=calib.rms, max_m=calib.max_residual)
     if out_path is not None:
         calib.save(out_path)

@@ -107,6 +107,23 @@ class GantryConfig(DeviceConfig):
     home_timeout: float = Field(default=60.0, gt=0.0)
     travel: TravelConfig = Field(default_factory=lambda: TravelConfig())
     """Software travel limits per axis, checked before every move on every backend."""
+    home_on_start: bool = False
+    """Home when the daemon starts. Off on a real cell (a person homes with
+    ``zenpickctl home`` or ``start``, after looking at the cell); on in the sim."""
+
+
+MIN_CAL_POINTS, MAX_CAL_POINTS = 20, 400
+
+
+class CalibrationConfig(_Strict):
+    """The calibration volume: sphere-centre positions on a 3-D grid (gantry frame, m).
+    Ranges left out derive from ``[grid]`` (10 % inside each side) and ``[gantry.travel]``."""
+
+    points: int = Field(default=60, ge=MIN_CAL_POINTS, le=MAX_CAL_POINTS)
+    x_range: tuple[float, float] | None = None
+    y_range: tuple[float, float] | None = None
+    z_range: tuple[float, float] = (0.05, 0.35)
+    sphere_radius: float = Field(default=0.025, gt=0.0, le=0.1)
 
 
 class SimConfig(_Strict):
@@ -184,6 +201,7 @@ class Config(_Strict):
     plc: DeviceConfig = Field(default_factory=DeviceConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
     picking: PickingConfig = Field(default_factory=PickingConfig)
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     learning: LearningConfig = Field(default_factory=LearningConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
@@ -197,6 +215,18 @@ class Config(_Strict):
                 f"gripper_geometry.max_opening={g.max_opening} must be < 2*finger_length"
             )
         return self
+
+    def calibration_volume(self) -> dict[str, tuple[float, float]]:
+        """x/y/z ranges of the calibration grid (m), configured or derived."""
+        c, gr, tr = self.calibration, self.grid, self.gantry.travel
+
+        def inside(lo: float, hi: float, t: tuple[float, float]) -> tuple[float, float]:
+            m = 0.1 * (hi - lo)
+            return max(lo + m, t[0]), min(hi - m, t[1])
+
+        x = c.x_range or inside(gr.x0, gr.x0 + gr.nx * gr.cell, tr.x)
+        y = c.y_range or inside(gr.y0, gr.y0 + gr.ny * gr.cell, tr.y)
+        return {"x_range": tuple(x), "y_range": tuple(y), "z_range": tuple(c.z_range)}
 
     @property
     def socket_path(self) -> Path:

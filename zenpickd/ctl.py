@@ -22,8 +22,9 @@ COMMANDS = {
     "stop": "stop picking after the current pick and park",
     "pause": "pause between picks",
     "resume": "resume after pause",
-    "calibrate": "run the 60-point camera-to-gantry calibration",
-    "estop-reset": "leave FAULT once the e-stop is released",
+    "calibrate": "run the camera-to-gantry calibration (idle only)",
+    "home": "home the gantry (idle only)",
+    "estop-reset": "leave FAULT once the e-stop is released (moves nothing)",
     "model": "the current model's manifest",
     "mode": "set the belt mode: continuous | clean",
 }
@@ -41,7 +42,8 @@ def _default_socket(config: str | None) -> Path:
 
 def _fmt_status(s: dict) -> str:
     lines = [
-        f"state     {s.get('state')}  (mode {s.get('mode')})",
+        f"state     {s.get('state')}  (mode {s.get('mode')})"
+        + ("" if s.get("homed", True) else "  gantry NOT HOMED: `zenpickctl home`"),
         f"picks     {s.get('picks')}  successes {s.get('successes')}",
         "success   last 25: {}  last 100: {}".format(
             _pct(s.get("success_last_25")), _pct(s.get("success_last_100"))
@@ -82,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         if name == "mode":
             p.add_argument("belt_mode", choices=["continuous", "clean"])
         if name == "calibrate":
-            p.add_argument("--points", type=int, default=60)
+            p.add_argument("--points", type=int, default=None,
+                           help="grid positions (default: calibration.points of the config)")
     try:
         args = ap.parse_args(argv)
     except SystemExit as e:
@@ -98,8 +101,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "mode":
         params["mode"] = args.belt_mode
     if args.command == "calibrate":
-        params["points"] = args.points
+        if args.points is not None:
+            params["points"] = args.points
         timeout = max(timeout, 600.0)
+    if args.command == "home":
+        timeout = max(timeout, 120.0)
     client = ControlClient(path, timeout=timeout)
     try:
         result = client.call(method, **params)

@@ -8,7 +8,15 @@ interfaces, so the same code drives the sim and a real cell.
 
 Conveyor tracking: a frame is paired with the belt encoder at capture; each
 motion target is shifted along +x by the belt travel from capture until the
-gripper gets there (predicted from the belt speed and the move time).
+gripper gets there (predicted from the belt speed and the move time). A
+handle whose predicted grasp pose lies outside the gantry's travel is not
+attempted ("out_of_reach"); a tracked target that drifts out of travel
+during the pick is clamped to it, never sent as it is.
+
+Stopping: the picker is a job's body. A safe stop latches the devices
+(every later command is refused) and cancels the task running ``pick`` at
+whatever phase it is in; ``abort()`` cancels the release still opening the
+fingers.
 """
 
 from __future__ import annotations
@@ -145,12 +153,16 @@ class Picker:
         self.geometry, self.limits, self.s = geometry, limits, settings
         self.rng, self.executor = rng, executor
         self.phase: Phase = Phase.WAIT
+        self.on_phase: list = []
+        """Callables ``f(phase)`` run as each phase begins (tests inject faults there)."""
         self.belt_speed = 0.0
         self._opening: asyncio.Task | None = None   # release still opening the fingers
 
     # -- phases -----------------------------------------------------------
     async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
         self.phase = phase
+        for fn in list(self.on_phase):
+            fn(phase)
         t0 = self.clock.now()
         try:
             # the drivers enforce phase_timeout on their own clock; this wall
@@ -164,16 +176,40 @@ class Picker:
     async def _move(self, pose: Pose) -> Pose:
         return await self.gantry.move_to(pose, timeout=self.s.phase_timeout)
 
-    async def _track(self, x: float, y: float, z: float, yaw: float, enc0: float) -> Pose:
-        """Move to (x, y, z) shifted by the belt travel since the capture."""
-        here = await self.gantry.pose()
+    async def _tracked(self, x: float, y: float, z: float, yaw: float, enc0: float,
+                       here: Pose | None = None) -> Pose:
+        """Where (x, y, z) will be when the gantry gets there: shifted by the belt
+        travel since the capture plus the move's predicted time at belt speed."""
+        here = here or await self.gantry.pose()
         travel = (await self.plc.belt_position()) - enc0
         target = Pose(x + travel, y, z, yaw)
         if self.belt_speed > 0:
             for _ in range(2):  # predict where the handle is when we arrive
                 dt = move_time(here, target, self.limits)
                 target = Pose(x + travel + self.belt_speed * dt, y, z, yaw)
-        return await self._move(target)
+        return target
+
+    async def _track(self, x: float, y: float, z: float, yaw: float, enc0: float) -> Pose:
+        """Move to (x, y, z) shifted by the belt travel since the capture, clamped
+        to the gantry's travel."""
+        target = await self._tracked(x, y, z, yaw, enc0)
+        return await self._move(self._clamp(target))
+
+    def _clamp(self, p: Pose) -> Pose:
+        tr = getattr(self.gantry, "travel", None)
+        if tr is None or tr.contains(p):
+            return p
+        v = [min(max(c, lo), hi) for c, (lo, hi) in
+             zip(p.as_tuple(), (tr.x, tr.y, tr.z, tr.yaw), strict=True)]
+        log.warning("tracked_target_clamped", target=[round(c, 4) for c in p.as_tuple()],
+                    clamped=[round(c, 4) for c in v])
+        return Pose(*v)
+
+    def abort(self) -> None:
+        """Cancel the release still opening the fingers (a safe stop opens nothing)."""
+        task, self._opening = self._opening, None
+        if task is not None and not task.done():
+            task.cancel()
 
     async def pick(self) -> PickResult:
         """One pick cycle; raises driver errors (DeviceError) for the supervisor."""
@@ -209,6 +245,13 @@ class Picker:
         # gantry z is the closed-tip height; at contact the tips (opening w)
         # sit at the handle height
         z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
+        # the grasp pose when the gantry would get there: out of travel is no attempt
+        at_safe = await self._tracked(h["x"], h["y"], s.safe_z, yaw, enc0, here)
+        grasp = await self._tracked(h["x"], h["y"], z_grip, yaw, enc0, at_safe)
+        reach = getattr(self.gantry, "reachable", None)
+        if reach is not None and not (reach(at_safe) and reach(grasp)):
+            return PickResult("nothing", "out_of_reach", handle=h, score=score, phases=phases,
+                              plan=plan, model_version=version, encoder_at_capture=enc0)
 
         async def approach():
             # the fingers open while the gantry travels at the safe height

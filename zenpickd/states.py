@@ -12,10 +12,11 @@ Two states, not one enum (Moonraker's ``KlippyState`` beside its job state):
 At most one job runs, and only a job moves the cell: every request that
 starts one is allowed only from ``Job.NONE`` (or resumes the same picking
 job), and the job is NONE again only once the job's task has ended
-(``job_done``), never while it still runs. ``TABLE`` maps (machine, job, request) to the new pair; a pair with no
-entry for a request is refused with ``refusal()``'s reason. ``CellState``
-checks every change against the table in ``apply`` and tells its listeners
-(old, new, request, detail), so each transition is one event.
+(``job_done``), never while it still runs. ``TABLE`` maps (machine, job,
+request) to the new pair; a pair with no entry for a request is refused
+with ``refusal()``'s reason. ``CellState`` checks every change against the
+table in ``apply`` and tells its listeners (old, new, request, detail), so
+each transition is one event.
 
 ``python -m zenpickd.states`` prints the table as Markdown (it is in
 docs/architecture.md, and a test keeps the two equal).

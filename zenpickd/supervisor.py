@@ -1,16 +1,23 @@
-"""The asyncio supervisor: wires drivers, perception, picking, learning and
-the control socket, and owns restarts and the one safe stop.
+"""The asyncio supervisor: brings the parts up in order, runs the one job that
+owns motion, and owns the one safe stop every fault fans into.
 
-States: STARTING -> HOMING -> IDLE <-> PICKING <-> PAUSED; CALIBRATING;
-FAULT (after a safe stop; left by ``estop-reset`` or ``start``); STOPPING.
+Parts (each its own module): the devices (``wiring``), the safety monitors
+(``safety``), the belt modes (``belt``), learning (``training``), the jobs
+(``jobs``: picking, homing, calibrating), the counters (``stats``) and the
+control socket (``control``). States and their allowed transitions live in
+``zenpickd.states``; every change goes through ``CellState.apply``.
+
+The safe stop (``safe_stop``): enter FAULT, latch every motion device (all
+latches are set before any halt is awaited, so nothing the running job still
+sends reaches a device), cancel the job at its current phase, halt each
+device in its own try. FAULT is left only by ``estop-reset`` (or ``start``,
+which resets first) after its checks.
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import contextlib
-import enum
 import os
 import signal
 import sys
@@ -23,72 +30,80 @@ import numpy as np
 from drivers.errors import DeviceError
 from drivers.gripper.geometry import FingerGeometry
 from drivers.health import Health, HealthState
-from zenpickd.config import Config
-from zenpickd.control import REFUSED, ControlServer, RpcError
+from zenpickd import jobs, safety
+from zenpickd.belt import MODES, Belt
+from zenpickd.config import MAX_CAL_POINTS, MIN_CAL_POINTS, Config
+from zenpickd.control import INVALID_PARAMS, REFUSED, ControlServer, RpcError
 from zenpickd.logs import get_logger
-from zenpickd.notify import Notifier, watchdog_interval
-from zenpickd.picking import PhaseTimeout, Picker, PickResult, PickSettings
-from zenpickd.trainer_link import TrainerLink
+from zenpickd.notify import Notifier
+from zenpickd.picking import PhaseTimeout, Picker, PickSettings
+from zenpickd.states import CellState, Job, Machine, Refused
+from zenpickd.stats import PickStats
 from zenpickd.wiring import Devices, build_devices, limits_of, stop_emulators
 
 log = get_logger("zenpickd.supervisor")
 
-
-class State(enum.Enum):
-    STARTING = "starting"
-    HOMING = "homing"
-    IDLE = "idle"
-    PICKING = "picking"
-    PAUSED = "paused"
-    CALIBRATING = "calibrating"
-    FAULT = "fault"
-    STOPPING = "stopping"
+#: Request -> control method name (``zenpickctl`` subcommands map 1:1).
+METHODS = ("status", "start", "stop", "pause", "resume", "calibrate", "home", "estop_reset",
+           "model", "mode")
 
 
 class Supervisor:
+    """The daemon. ``devices`` and ``make_planner`` replace what config would
+    build (tests and tools); ``observers`` are called after every pick with
+    ``(supervisor, PickResult)`` (experiments score against the sim there)."""
+
     def __init__(self, cfg: Config, notifier: Notifier | None = None,
-                 progress: bool = False) -> None:
+                 progress: bool = False, *, devices: Devices | None = None,
+                 make_planner=None) -> None:
         self.cfg = cfg
         self.notifier = notifier or Notifier()
         self.progress = progress
-        self.state = State.STARTING
+        self.state = CellState()
+        self.state.listeners.append(self._log_transition)
         self.mode = cfg.cell.mode
         self.fault: str | None = None
-        self.devices: Devices | None = None
+        self.devices: Devices | None = devices
+        self._injected_devices = devices is not None
+        self._make_planner_fn = make_planner
         self.picker: Picker | None = None
         self.planner = None
         self.calibration = None
         self.store = None
-        self.models = None
-        self.trainer: TrainerLink | None = None
-        self.recent = collections.deque(maxlen=100)
-        self.picks = 0           # attempts this run
-        self.successes = 0
-        self.total_attempts = 0  # in the store
-        self.model_swaps = 0
+        self.training = None
+        self.belt: Belt | None = None
+        self.stats = PickStats()
         self.exit_code = 0
+        self.observers: list = []
+        self.trainer_stderr = None
+        """File for the trainer subprocess's logs (None: inherit ours)."""
+        self.rng = np.random.default_rng(cfg.picking.seed)
+        self.feature_schema: int | None = None
+        self.loop_health = safety.LoopHealth(self.notifier, self._status_line,
+                                             lag_warn=cfg.watchdog.lag_warn,
+                                             lag_fault=cfg.watchdog.lag_fault)
         self._stop = asyncio.Event()
-        self._run_gate = asyncio.Event()
-        self._in_pick = False
+        self._job_task: asyncio.Task | None = None
+        self._picking: jobs.PickingJob | None = None
         self._safe_stopping = False
-        self._last_train_clock = 0.0
-        self._attempts_at_last_train = 0
-        self._loop_lag = 0.0
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
         self._store_pool = ThreadPoolExecutor(1, thread_name_prefix="store")
         self._tasks: list[asyncio.Task] = []
-        self.trainer_stderr = None
-        """File for the trainer subprocess's logs (None: inherit ours)."""
-        self.observers: list = []
-        """Callables ``f(supervisor, PickResult)`` run after every pick (tools use
-        them to score experiments against the sim's ground truth)."""
-        self.rng = np.random.default_rng(cfg.picking.seed)
         self.control = ControlServer(cfg.socket_path, cfg.control.mode)
-        for name in ("status", "start", "stop", "pause", "resume", "calibrate",
-                     "estop_reset", "model", "mode"):
+        for name in METHODS:
             self.control.register(name, getattr(self, f"rpc_{name}"))
 
-    # -- lifecycle -----------------------------------------------------------
+    # -- compatibility views ---------------------------------------------------------
+    @property
+    def state_label(self) -> str:
+        return self.state.label
+
+    @property
+    def motion_devices(self) -> list:
+        d = self.devices
+        return [] if d is None else [d.gantry, d.gripper, d.plc]
+
+    # -- lifecycle ---------------------------------------------------------------------
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -99,7 +114,7 @@ class Supervisor:
                  state_dir=str(self.cfg.cell.state_dir))
         await self._open_store()
         await self.control.start()
-        self._spawn(self._loop_health(), "loop_health")
+        self._spawn(self.loop_health.run(), "loop_health")
         if self.progress:
             self._spawn(self._progress(), "progress")
         try:
@@ -107,8 +122,6 @@ class Supervisor:
         except Exception as err:
             log.exception("bring_up_failed", error=str(err))
             await self.safe_stop(f"bring-up failed: {err}")
-        self._spawn(self._picking_loop(), "picking")
-        self._spawn(self._estop_monitor(), "estop")
         await self._stop.wait()
         await self._shutdown()
         return self.exit_code
@@ -117,7 +130,6 @@ class Supervisor:
         if not self._stop.is_set():
             log.info("stop_requested", why=why)
             self._stop.set()
-            self._run_gate.set()  # wake the picking loop so it sees the stop
 
     def _spawn(self, coro, name: str) -> asyncio.Task:
         t = asyncio.create_task(coro, name=name)
@@ -132,8 +144,7 @@ class Supervisor:
         if exc is not None:
             log.error("task_died", task=t.get_name(), error=repr(exc))
             asyncio.get_running_loop().create_task(
-                self.safe_stop(f"task {t.get_name()} died: {exc!r}")
-            )
+                self.safe_stop(f"task {t.get_name()} died: {exc!r}"))
 
     async def _open_store(self) -> None:
         from zenpickd.learning.store import AttemptStore
@@ -142,16 +153,21 @@ class Supervisor:
             self.store = AttemptStore(self.cfg.db_path)
             return self.store.recent_labels(100), self.store.count()
 
-        labels, n = await self._in_store(open_)
-        self.recent.extend(int(v) for v in labels)
-        self.total_attempts = n
-        self._attempts_at_last_train = n
+        labels, n = await self.in_store(open_)
+        self.stats.seed(labels, n)
         log.info("store_open", path=str(self.cfg.db_path), attempts=n)
 
-    async def _in_store(self, fn, *args):
+    async def in_store(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self._store_pool, fn, *args)
 
+    async def in_executor(self, fn, *args):
+        """Run array code off the event loop (the perception thread)."""
+        return await asyncio.get_running_loop().run_in_executor(self._perception_pool, fn,
+                                                                *args)
+
     async def _bring_up(self) -> None:
+        """In order: heavy imports, devices, safety monitors, belt halted, learning,
+        calibration, homing (if configured), autocalibration, READY, autostart."""
         cfg = self.cfg
         # Import the heavy modules (sklearn, skops, numba kernels) before any
         # driver runs: an import holds the event loop for seconds, and a
@@ -159,25 +175,47 @@ class Supervisor:
         import zenpickd.calibrate
         import zenpickd.learning.model
         import zenpickd.perception.pipeline  # noqa: F401
-        self.devices = await asyncio.get_running_loop().run_in_executor(
-            None, build_devices, cfg)
-        for name, dev in self.devices.items():
+        from zenpickd.perception.features import FeatureConfig, feature_length, schema_version
+        from zenpickd.training import Training
+
+        if self.devices is None:
+            self.devices = await asyncio.get_running_loop().run_in_executor(
+                None, build_devices, cfg)
+        d = self.devices
+        for name, dev in d.items():
             await self._connect_with_backoff(name, dev)
-        self._set_state(State.HOMING)
-        await self.devices.gantry.home(timeout=cfg.gantry.home_timeout)
-        await self.devices.plc.belt_halt()
-        self._spawn(self._heartbeat(), "plc_heartbeat")
-        self._load_models()
-        await asyncio.get_running_loop().run_in_executor(None, self.models.refresh)
-        self._start_trainer()
+        in_fault = lambda: self.state.machine is Machine.FAULT  # noqa: E731
+        self._spawn(safety.plc_heartbeat(d.plc, self.safe_stop, in_fault=in_fault),
+                    "plc_heartbeat")
+        self._spawn(safety.estop_monitor(d.plc, self.safe_stop, in_fault=in_fault), "estop")
+        await d.plc.belt_halt()
+        self.belt = Belt(d.plc, d.clock, cfg.picking.belt_speed, cfg.picking.clean_advance)
+        fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
+        self.feature_schema = schema_version(fcfg)
+        self.training = Training(cfg, d.clock, self.feature_schema, feature_length(fcfg),
+                                 stderr=self.trainer_stderr)
+        await self.training.start(self.stats.total_attempts, self._spawn)
         await self._load_calibration()
-        if self.calibration is None and cfg.cell.autostart:
+        starting = lambda: self.state.machine is Machine.STARTING  # noqa: E731
+        if cfg.gantry.home_on_start and not d.gantry.homed and starting():
+            await self._run_job("home", jobs.home_job(self))
+        if not d.gantry.homed:
+            log.warning("gantry_not_homed",
+                        hint="run `zenpickctl home` (or `start`, which homes first)")
+        if self.calibration is None and cfg.cell.autostart and starting():
+            from zenpickd.calibration import CalibrationError
             log.info("no_calibration_autocalibrating", path=str(cfg.calibration_path))
-            await self._calibrate(60)
-        self._set_state(State.IDLE)
-        self.notifier.ready(f"idle; {self.total_attempts} attempts stored")
-        log.info("ready", attempts=self.total_attempts,
-                 model=self._model_info().get("version"))
+            try:
+                await self._run_job("calibrate",
+                                    jobs.calibrate_job(self, cfg.calibration.points))
+            except CalibrationError as err:
+                log.error("autocalibration_failed", error=str(err))
+        if not starting():
+            return                                          # a fault during bring-up
+        self.state.apply("ready")
+        self.notifier.ready(f"idle; {self.stats.total_attempts} attempts stored")
+        log.info("ready", attempts=self.stats.total_attempts, homed=d.gantry.homed,
+                 model=self.training.model_info().get("version"))
         if cfg.cell.autostart:
             await self.rpc_start()
 
@@ -194,20 +232,18 @@ class Supervisor:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 5.0)
 
-    async def _build_planner(self) -> None:
+    async def build_planner(self) -> None:
         """Build the planner off the event loop and warm it up on a blank frame:
         the first call compiles the numba kernels (seconds), which must not
         stall driver heartbeats on the loop nor the first pick."""
-        loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self._perception_pool, self._make_planner)
+        await self.in_executor(self._make_planner)
         shape = (480, 640)
         intr = getattr(self.devices.camera, "intrinsics", None)
         if intr is not None and getattr(intr, "height", None):
             shape = (intr.height, intr.width)
-        blank = np.zeros(shape, np.float32)
         t0 = time.perf_counter()
-        await loop.run_in_executor(self._perception_pool, self.planner.plan, blank, None,
-                                   np.random.default_rng(0))
+        await self.in_executor(self.planner.plan, np.zeros(shape, np.float32), None,
+                               np.random.default_rng(0))
         log.info("planner_ready", warmup_s=round(time.perf_counter() - t0, 3))
 
     def _make_planner(self) -> None:
@@ -216,26 +252,25 @@ class Supervisor:
         from zenpickd.perception.grid import Grid
         from zenpickd.perception.pipeline import Planner
 
-        cfg = self.cfg
+        cfg, p = self.cfg, self.cfg.picking
         self.geometry = FingerGeometry(**cfg.gripper_geometry.model_dump())
-        grid = Grid(**cfg.grid.model_dump())
-        gm = GripperModel(self.geometry, cell=grid.cell)
-        fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
-        self.feature_cfg = fcfg
-        self.planner = Planner(self.calibration, grid, gm, fcfg,
-                               n_sample=cfg.picking.n_sample, n_angles=cfg.picking.n_angles,
-                               low=cfg.picking.low_score, p_low=cfg.picking.p_low,
-                               low_rel=cfg.picking.low_score_rel)
-        p = cfg.picking
+        if self._make_planner_fn is not None:
+            self.planner = self._make_planner_fn(self)
+        else:
+            grid = Grid(**cfg.grid.model_dump())
+            gm = GripperModel(self.geometry, cell=grid.cell)
+            self.planner = Planner(self.calibration, grid, gm,
+                                   FeatureConfig(use_unknown=p.use_unknown),
+                                   n_sample=p.n_sample, n_angles=p.n_angles, low=p.low_score,
+                                   p_low=p.p_low, low_rel=p.low_score_rel)
         settings = PickSettings(
             safe_z=cfg.gantry.safe_z, approach_clearance=p.approach_clearance,
             lift_height=p.lift_height, chute=tuple(cfg.gantry.chute),
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
-            release_dwell=p.release_dwell,
-        )
+            release_dwell=p.release_dwell)
         d = self.devices
         self.picker = Picker(camera=d.camera, gantry=d.gantry, gripper=d.gripper, plc=d.plc,
-                             clock=d.clock, planner=self.planner, model_slot=self.models,
+                             clock=d.clock, planner=self.planner, model_slot=self.training,
                              geometry=self.geometry, limits=limits_of(cfg), settings=settings,
                              rng=self.rng, executor=self._perception_pool)
 
@@ -243,60 +278,32 @@ class Supervisor:
         from zenpickd.calibration import CalibrationError, ProjectiveCalibration
 
         path = self.cfg.calibration_path
-        if not path.exists():
+        if self._make_planner_fn is None and not path.exists():
             log.warning("no_calibration", path=str(path))
             return
-        try:
-            self.calibration = ProjectiveCalibration.load(path)
-        except (CalibrationError, ValueError, OSError) as err:
-            log.error("calibration_unusable", path=str(path), error=str(err))
-            return
-        await self._build_planner()
-        log.info("calibration_loaded", path=str(path), rms_m=self.calibration.rms)
-
-    def _load_models(self) -> None:
-        from zenpickd.learning.model import ModelWatcher
-        from zenpickd.perception.features import (
-            FEATURE_SCHEMA_VERSION,
-            FeatureConfig,
-            feature_length,
-        )
-
-        fl = feature_length(FeatureConfig(use_unknown=self.cfg.picking.use_unknown))
-        self.feature_length = fl
-        self.models = ModelWatcher(self.cfg.models_dir, FEATURE_SCHEMA_VERSION, fl)
-        if self.picker is not None:
-            self.picker.model_slot = self.models
-
-    def _start_trainer(self) -> None:
-        lc = self.cfg.learning
-        if lc.schedule == "never":
-            return
-        self.trainer = TrainerLink(
-            db=self.cfg.db_path, models=self.cfg.models_dir, min_samples=lc.min_samples,
-            min_per_class=lc.min_per_class, keep=lc.keep_models,
-            on_published=self._on_model_published, stderr=self.trainer_stderr,
-        )
-        self._spawn(self.trainer.run(), "trainer")
-
-    async def _on_model_published(self, msg: dict) -> None:
-        swapped = await asyncio.get_running_loop().run_in_executor(None, self.models.refresh)
-        if swapped:
-            self.model_swaps += 1
-            log.info("model_swapped", **self._model_info())
+        if path.exists():
+            try:
+                self.calibration = ProjectiveCalibration.load(path)
+            except (CalibrationError, ValueError, OSError) as err:
+                log.error("calibration_unusable", path=str(path), error=str(err))
+                return
+        await self.build_planner()
+        log.info("calibration_loaded", path=str(path),
+                 rms_m=getattr(self.calibration, "rms", None))
 
     async def _shutdown(self) -> None:
-        self._set_state(State.STOPPING)
         self.notifier.stopping()
-        # let a pick in flight finish (it ends holding nothing), bounded
-        for _ in range(200):
-            if not self._in_pick:
-                break
-            await asyncio.sleep(0.05)
+        # a picking job finishes its pick (it ends holding nothing), bounded
+        if self._picking is not None and self._job_task is not None:
+            self._picking.stop_requested = True
+            self._picking.wake()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(self._job_task), 10.0)
+        if self.state.machine is not Machine.STOPPING:
+            self.state.apply("shutdown")
+        await self._cancel_job()
         for t in self._tasks:
             t.cancel()
-        # bounded: a task that does not end must not keep the daemon from
-        # halting the devices and closing the store
         pending = (await asyncio.wait(self._tasks, timeout=10.0))[1] if self._tasks else ()
         if pending:
             log.error("tasks_not_stopping", tasks=sorted(t.get_name() for t in pending))
@@ -306,363 +313,316 @@ class Supervisor:
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(dev.close(), 2.0)
                 log.debug("closed", device=name)
-            stop_emulators(self.devices.emulators)
-            w = self.devices.world
-            if w is not None and hasattr(w, "close"):
-                with contextlib.suppress(Exception):
-                    w.close()
-        if self.trainer is not None:
-            try:
-                await asyncio.wait_for(self.trainer.close(), 15.0)
-            except TimeoutError:
-                log.error("trainer_not_stopping")
+            if not self._injected_devices:
+                stop_emulators(self.devices.emulators)
+                w = self.devices.world
+                if w is not None and hasattr(w, "close"):
+                    with contextlib.suppress(Exception):
+                        w.close()
+        if self.training is not None:
+            await self.training.close()
         if self.store is not None:
-            await self._in_store(self.store.close)
+            await self.in_store(self.store.close)
         await self.control.stop()
         self._perception_pool.shutdown(wait=False, cancel_futures=True)
         self._store_pool.shutdown(wait=True)
-        log.info("stopped", picks=self.picks, successes=self.successes)
+        log.info("stopped", picks=self.stats.picks, successes=self.stats.successes)
 
-    # -- safety ------------------------------------------------------------------
+    # -- the safe stop -------------------------------------------------------------------
     async def _halt_all(self, why: str) -> None:
-        """Stop motion and belt; each device in its own try so one cannot block another."""
-        if self.devices is None:
-            return
-        for name, action in (("gantry", self.devices.gantry.stop),
-                             ("plc", self.devices.plc.belt_halt)):
+        """Latch and halt every motion device, each in its own try (bounded)."""
+        for dev in self.motion_devices:
+            dev.latch.set(why)
+        for dev in self.motion_devices:
             try:
-                await asyncio.wait_for(action(), 2.0)
+                await asyncio.wait_for(dev.stop(why), 3.0)
             except Exception as err:
-                log.error("halt_failed", device=name, why=why, error=repr(err))
+                log.error("halt_failed", device=dev.name, why=why, error=repr(err))
 
     async def safe_stop(self, reason: str) -> None:
         """The one safe stop every fault fans into (idempotent)."""
-        if self.state is State.FAULT or self._safe_stopping:
+        if self._safe_stopping or self.state.machine is Machine.FAULT:
             return
         self._safe_stopping = True
         try:
-            self._run_gate.clear()
-            self.fault = reason
-            self._set_state(State.FAULT)
+            for dev in self.motion_devices:        # refuse motion before anything else runs
+                dev.latch.set(reason)
+            if self.state.machine is not Machine.STOPPING:
+                self.fault = reason
+                self.state.apply("fault", reason)
             log.error("safe_stop", reason=reason)
+            if self.picker is not None:
+                self.picker.abort()
+            job = self._job_task
+            if job is not None and not job.done():
+                job.cancel()
             await self._halt_all(reason)
+            if job is not None:
+                with contextlib.suppress(BaseException):
+                    await asyncio.wait_for(asyncio.shield(job), 5.0)
             if self.cfg.cell.exit_on_fault:
                 self.exit_code = 1
                 self.request_stop(f"fault: {reason}")
         finally:
             self._safe_stopping = False
 
-    async def _estop_monitor(self) -> None:
-        while True:
-            await asyncio.sleep(0.05)
-            if self.devices is None:
-                continue
-            try:
-                active = await asyncio.wait_for(self.devices.plc.estop(), 1.0)
-            except Exception as err:
-                await self.safe_stop(f"plc: cannot read e-stop: {err}")
-                await asyncio.sleep(0.5)
-                continue
-            if active and self.state is not State.FAULT:
-                await self.safe_stop("e-stop active")
+    # -- jobs ------------------------------------------------------------------------------
+    def _log_transition(self, t) -> None:
+        log.info("state", old=f"{t.old[0].value}/{t.old[1].value}",
+                 new=f"{t.new[0].value}/{t.new[1].value}", request=t.request,
+                 detail=t.detail or None)
 
-    async def _heartbeat(self) -> None:
-        while True:
-            try:
-                await asyncio.wait_for(self.devices.plc.heartbeat(), 1.0)
-            except Exception as err:
-                await self.safe_stop(f"plc: heartbeat failed: {err}")
-            await asyncio.sleep(0.1)
+    def _request(self, request: str, detail: str = ""):
+        try:
+            return self.state.apply(request, detail)
+        except Refused as err:
+            raise RpcError(REFUSED, str(err)) from None
 
-    async def _loop_health(self) -> None:
-        period = watchdog_interval() or 1.0
-        tick = 0.1
-        last_feed = 0.0
-        while True:
-            t0 = time.perf_counter()
-            await asyncio.sleep(tick)
-            lag = time.perf_counter() - t0 - tick
-            self._loop_lag = max(lag, 0.9 * self._loop_lag)
-            if lag > self.cfg.watchdog.lag_warn:
-                log.warning("event_loop_lag", lag_s=round(lag, 3))
-            now = time.monotonic()
-            if lag < self.cfg.watchdog.lag_fault and now - last_feed >= period:
-                self.notifier.watchdog()
-                self.notifier.status(self._status_line())
-                last_feed = now
+    def _start_job(self, request: str, coro) -> asyncio.Task:
+        """Enter the job ``request`` starts (the table refuses otherwise) and run
+        ``coro`` as the one task that owns motion."""
+        try:
+            self._request(request)
+        except BaseException:
+            coro.close()
+            raise
+        task = asyncio.create_task(self._job_body(coro), name=f"job-{request}")
+        task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved
+        self._job_task = task
+        return task
 
-    # -- picking -------------------------------------------------------------------
-    def _set_state(self, s: State) -> None:
-        if s is not self.state:
-            log.info("state", old=self.state.value, new=s.value)
-            self.state = s
+    async def _job_body(self, coro):
+        try:
+            return await coro
+        except asyncio.CancelledError:
+            raise
+        except (DeviceError, PhaseTimeout) as err:
+            await self.safe_stop(str(err))
+            raise
+        except Exception as err:
+            from zenpickd.calibration import CalibrationError
+            if isinstance(err, CalibrationError | ValueError):
+                raise                               # the job failed; the cell is fine
+            log.exception("job_crashed")
+            await self.safe_stop(f"job crashed: {err!r}")
+            raise
+        finally:
+            if self._job_task is asyncio.current_task():
+                self._job_task = None
+                self._picking = None
+                if self.state.allowed("job_done"):
+                    self.state.apply("job_done")
 
-    async def _apply_mode(self) -> None:
-        if self.mode == "continuous":
-            await self.devices.plc.belt_run(self.cfg.picking.belt_speed)
-            self.picker.belt_speed = self.cfg.picking.belt_speed
-        else:
-            await self.devices.plc.belt_halt()
-            self.picker.belt_speed = 0.0
+    async def _run_job(self, request: str, coro):
+        """Start a job and wait for it; its errors reach the caller."""
+        return await self._start_job(request, coro)
 
-    async def _picking_loop(self) -> None:
-        while not self._stop.is_set():
-            await self._run_gate.wait()
-            if self._stop.is_set():
-                break
-            if self.state is not State.PICKING:
-                self._run_gate.clear()
-                continue
-            self._in_pick = True
-            try:
-                await self._maybe_train()
-                res = await self.picker.pick()
-                await self._after_pick(res)
-            except (DeviceError, PhaseTimeout) as err:
-                await self.safe_stop(str(err))
-            except asyncio.CancelledError:
-                raise
-            except Exception as err:
-                log.exception("pick_crashed")
-                await self.safe_stop(f"pick crashed: {err!r}")
-            finally:
-                self._in_pick = False
-
-    async def _after_pick(self, res: PickResult) -> None:
-        d = self.devices
-        for fn in self.observers:
-            try:
-                fn(self, res)
-            except Exception:
-                log.exception("observer_failed")
-        if not res.attempted:
-            log.info("nothing_to_pick", reason=res.reason, mode=self.mode)
-            if self.mode == "clean":
-                await self._advance_belt(self.cfg.picking.clean_advance)
-            else:
-                await d.clock.sleep(self.cfg.picking.empty_wait)
+    async def _cancel_job(self) -> None:
+        task = self._job_task
+        if task is None or task.done():
             return
-        label = 1 if res.verdict == "success" else 0
-        attempt_id = await self._record(res, label)
-        res.attempt_id = attempt_id
-        self.picks += 1
-        self.total_attempts += 1
-        self.successes += label
-        self.recent.append(label)
-        log.info("pick", attempt=attempt_id, verdict=res.verdict, reason=res.reason,
-                 handle={k: round(v, 4) for k, v in (res.handle or {}).items()},
-                 score=res.score, model_version=res.model_version,
-                 phases_s={k: round(v, 3) for k, v in res.phases.items()},
-                 success_last_25=self._rate(25))
-        mp = self.cfg.cell.max_picks
-        if mp and self.picks >= mp:
-            log.info("max_picks_reached", picks=self.picks)
-            await self._stop_picking()
-            if self.cfg.cell.exit_when_done:
-                self.request_stop("max_picks reached")
+        task.cancel()
+        if self.picker is not None:
+            self.picker.abort()
+        with contextlib.suppress(BaseException):
+            await asyncio.wait_for(asyncio.shield(task), 5.0)
+        if self.devices is not None:
+            for dev in self.motion_devices:    # a cancelled move may still be running
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(dev.halt(), 3.0)
 
-    async def _record(self, res: PickResult, label: int) -> int:
-        from zenpickd.learning.store import Attempt
-        from zenpickd.perception.features import FEATURE_SCHEMA_VERSION
+    async def record(self, res, label: int) -> int:
+        att = jobs.attempt_of(res, label, self.feature_schema, self.devices.clock.now(),
+                              self.mode)
+        return await self.in_store(self.store.record, att)
 
-        plan, i = res.plan, res.plan.choice.index
-        h = res.handle
-        slices = plan.slices[i] if plan.slices is not None else None
-        att = Attempt(
-            x=h["x"], y=h["y"], z=h["z"], angle=h["angle"], opening=h["opening"],
-            extra_opening=h["extra"], features=np.asarray(plan.features[i], np.float32),
-            schema_version=FEATURE_SCHEMA_VERSION, label=label, slices=slices,
-            score=res.score, model_version=res.model_version,
-            clock_time=self.devices.clock.now(), wall_time=time.time(), timings=res.phases,
-            extra={"reason": res.reason, "encoder": res.encoder_at_capture, "mode": self.mode},
-        )
-        return await self._in_store(self.store.record, att)
-
-    async def _advance_belt(self, dist: float) -> None:
-        d = self.devices
-        p0 = await d.plc.belt_position()
-        speed = max(self.cfg.picking.belt_speed, 0.05)
-        await d.plc.belt_run(speed)
-        deadline = d.clock.now() + dist / speed * 3 + 2.0
-        while (await d.plc.belt_position()) - p0 < dist and d.clock.now() < deadline:
-            await d.clock.sleep(0.05)
-        await d.plc.belt_halt()
-
-    async def _maybe_train(self) -> None:
-        """The daemon owns the training schedule, on its own clock."""
-        if self.trainer is None:
-            return
-        lc = self.cfg.learning
-        now = self.devices.clock.now()
-        new = self.total_attempts - self._attempts_at_last_train
-        due = (lc.schedule == "interval" and now - self._last_train_clock >= lc.interval
-               and new > 0) or (lc.schedule == "every-n" and new >= lc.every_n)
-        if not due:
-            return
-        self._last_train_clock = now
-        self._attempts_at_last_train = self.total_attempts
-        reply = self.trainer.request_round()
-        if lc.lockstep:
-            with contextlib.suppress(asyncio.TimeoutError):
-                msg = await asyncio.wait_for(reply, 120.0)
-                if msg.get("event") == "model_published":
-                    await self._on_model_published(msg)
-
-    async def _stop_picking(self) -> None:
-        self._run_gate.clear()
-        if self.state in (State.PICKING, State.PAUSED):
-            self._set_state(State.IDLE)
-        with contextlib.suppress(Exception):
-            await self.devices.plc.belt_halt()
-
-    # -- control methods -------------------------------------------------------------
-    def _rate(self, n: int) -> float | None:
-        if not self.recent:
-            return None
-        tail = list(self.recent)[-n:]
-        return sum(tail) / len(tail)
-
-    def _model_info(self) -> dict[str, Any]:
-        m = self.models.current() if self.models is not None else None
-        if m is None:
-            return {}
-        man = m.manifest
-        return {"version": m.version, "samples": man.get("sample_count"),
-                "age_s": time.time() - _created(man), "score": man.get("oob_score",
-                                                                        man.get("score"))}
-
+    # -- control methods ------------------------------------------------------------------
     def _status_line(self) -> str:
-        r = self._rate(25)
-        m = self._model_info().get("version")
-        return (f"{self.state.value}; picks {self.picks}; last25 "
+        r = self.stats.rate(25)
+        m = self.training.model_info().get("version") if self.training else None
+        return (f"{self.state.label}; picks {self.stats.picks}; last25 "
                 f"{'-' if r is None else f'{100 * r:.0f}%'}; model {m or 'none'}; {self.mode}")
 
     async def rpc_status(self) -> dict:
-        drivers = {}
+        drivers: dict[str, Any] = {}
         if self.devices is not None:
             for name, dev in self.devices.items():
                 try:
                     drivers[name] = dev.health().as_dict()
                 except Exception as err:
                     drivers[name] = Health(HealthState.FAULT, repr(err)).as_dict()
+                latch = getattr(dev, "latch", None)
+                if latch is not None:
+                    drivers[name]["latched"] = latch.reason
+        g = self.devices.gantry if self.devices is not None else None
+        tr = self.training
         return {
-            "state": self.state.value, "mode": self.mode, "fault": self.fault,
-            "picks": self.picks, "successes": self.successes,
-            "attempts_stored": self.total_attempts,
-            "success_last_25": self._rate(25), "success_last_100": self._rate(100),
-            "model": self._model_info(), "model_swaps": self.model_swaps,
-            "trainer": self.trainer.state if self.trainer else "off",
-            "calibrated": self.calibration is not None,
+            "state": self.state.label, "machine": self.state.machine.value,
+            "job": self.state.job.value, "mode": self.mode, "fault": self.fault,
+            "homed": bool(g.homed) if g is not None else False,
+            "picks": self.stats.picks, "successes": self.stats.successes,
+            "attempts_stored": self.stats.total_attempts,
+            "success_last_25": self.stats.rate(25), "success_last_100": self.stats.rate(100),
+            "model": tr.model_info() if tr else {}, "model_swaps": tr.swaps if tr else 0,
+            "trainer": tr.status()["state"] if tr else "off",
+            "training": tr.status() if tr else None,
+            "calibrated": self.planner is not None,
             "clock_s": self.devices.clock.now() if self.devices else None,
-            "loop_lag_s": round(self._loop_lag, 4), "drivers": drivers,
+            "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
         }
 
     async def rpc_start(self) -> dict:
-        if self.state in (State.STARTING, State.HOMING, State.CALIBRATING, State.STOPPING):
-            raise RpcError(REFUSED, f"cannot start while {self.state.value}")
-        if self.state is State.FAULT:
+        if self.state.machine is Machine.FAULT:
             await self.rpc_estop_reset()
+        st = self.state
+        st.check("start")
         if self.planner is None:
             raise RpcError(REFUSED, "not calibrated: run `zenpickctl calibrate` first")
-        await self._apply_mode()
-        self._set_state(State.PICKING)
-        self._run_gate.set()
-        return {"state": self.state.value}
+        if st.job is Job.PICKING:
+            return {"state": st.label}
+        if st.job in (Job.PAUSED, Job.PAUSING):
+            return await self.rpc_resume()
+        job = jobs.PickingJob(self)
+        self._start_job("start", self._picking_body(job))
+        self._picking = job
+        return {"state": st.label}
+
+    async def _picking_body(self, job: jobs.PickingJob) -> str:
+        why = await job.run()
+        if why == "max_picks" and self.cfg.cell.exit_when_done:
+            self.request_stop("max_picks reached")
+        return why
 
     async def rpc_stop(self) -> dict:
-        """Stop picking; returns once the pick in flight (if any) has finished."""
-        await self._stop_picking()
-        for _ in range(600):
-            if not self._in_pick:
-                break
-            await asyncio.sleep(0.05)
-        return {"state": self.state.value}
+        """End the job: picking after its pick in flight (then the gantry parks),
+        homing and calibration at once. Returns when the job has ended."""
+        st = self.state
+        if st.job is Job.NONE:
+            self._request("stop")
+            return {"state": st.label}
+        job, task = st.job, self._job_task
+        self._request("stop")
+        if self._picking is not None and job is not Job.HOMING and job is not Job.CALIBRATING:
+            self._picking.stop_requested = True
+            self._picking.wake()
+            if task is not None:
+                done, _ = await asyncio.wait({task}, timeout=60.0)
+                if done:
+                    return {"state": self.state.label}
+        await self._cancel_job()
+        return {"state": self.state.label}
 
     async def rpc_pause(self) -> dict:
-        if self.state is not State.PICKING:
-            raise RpcError(REFUSED, f"not picking (state {self.state.value})")
-        self._run_gate.clear()
-        self._set_state(State.PAUSED)
-        return {"state": self.state.value}
+        """Pause at the pick's next safe point; waits for it (bounded) and says so."""
+        self._request("pause")
+        if self._picking is not None:
+            self._picking.wake()
+        bound = self.cfg.picking.phase_timeout * 3
+        t0 = time.monotonic()
+        while self.state.job is Job.PAUSING and time.monotonic() - t0 < bound:
+            await asyncio.sleep(0.05)
+        out = {"state": self.state.label}
+        if self.state.job is Job.PAUSING:
+            out["waiting"] = "for the pick in flight to reach a safe point"
+        return out
 
     async def rpc_resume(self) -> dict:
-        if self.state is not State.PAUSED:
-            raise RpcError(REFUSED, f"not paused (state {self.state.value})")
-        self._set_state(State.PICKING)
-        self._run_gate.set()
-        return {"state": self.state.value}
+        self._request("resume")
+        if self._picking is not None:
+            self._picking.wake()
+        return {"state": self.state.label}
+
+    async def rpc_home(self) -> dict:
+        """Home the gantry (idle only); returns once homed."""
+        if self.devices is None:
+            raise RpcError(REFUSED, "devices not up")
+        await self._run_job_rpc("home", jobs.home_job(self))
+        return {"state": self.state.label, "homed": self.devices.gantry.homed}
 
     async def rpc_estop_reset(self) -> dict:
-        if self.state is not State.FAULT:
-            return {"state": self.state.value}
+        """Leave FAULT after the checks: e-stop released, faulted devices reset,
+        latches released. Moves nothing."""
+        st = self.state
+        st.check("estop_reset")
+        if st.machine is not Machine.FAULT:
+            return {"state": st.label}
         if self.devices is None:
             raise RpcError(REFUSED, f"devices not up: {self.fault}")
-        if await self.devices.plc.estop():
-            raise RpcError(REFUSED, "e-stop still active: release it first")
-        for name, dev in self.devices.items():
-            h = dev.health()
-            if h.state is HealthState.FAULT:
-                with contextlib.suppress(Exception):
-                    await self._connect_with_backoff(name, dev, tries=2)
-        if not self.devices.gantry.homed:
-            await self.devices.gantry.home(timeout=self.cfg.gantry.home_timeout)
-        self.fault = None
-        self._set_state(State.IDLE)
-        return {"state": self.state.value}
-
-    async def rpc_calibrate(self, points: int = 60) -> dict:
-        if self.state not in (State.IDLE, State.PAUSED):
-            raise RpcError(REFUSED, f"calibrate needs state idle or paused, not "
-                           f"{self.state.value}")
-        prev = self.state
+        if self._job_task is not None and not self._job_task.done():
+            raise RpcError(REFUSED, "the stopped job is still ending; try again")
         try:
-            cal = await self._calibrate(points)
-        finally:
-            self._set_state(prev if prev is not State.PAUSED else State.IDLE)
-        return {"rms_m": cal.rms, "max_residual_m": cal.max_residual, "points": points,
+            if await self.devices.plc.estop():
+                raise RpcError(REFUSED, "e-stop still active: release it first")
+        except DeviceError as err:
+            raise RpcError(REFUSED, f"cannot read the e-stop: {err}") from None
+        for name, dev in self.devices.items():
+            if dev.health().state is HealthState.FAULT:
+                reset = getattr(dev, "reset", None)
+                try:
+                    if reset is not None:
+                        await reset()
+                    else:
+                        await self._connect_with_backoff(name, dev, tries=2)
+                except DeviceError as err:
+                    raise RpcError(REFUSED, f"{name} still faulted: {err}") from None
+        for dev in self.motion_devices:
+            dev.release()
+        self.fault = None
+        self._request("estop_reset")
+        if not self.devices.gantry.homed:
+            log.warning("gantry_not_homed",
+                        hint="run `zenpickctl home` (or `start`, which homes first)")
+        return {"state": self.state.label, "homed": self.devices.gantry.homed}
+
+    async def rpc_calibrate(self, points: int | None = None) -> dict:
+        pts = self.cfg.calibration.points if points is None else points
+        if isinstance(pts, bool) or not isinstance(pts, int) \
+                or not MIN_CAL_POINTS <= pts <= MAX_CAL_POINTS:
+            raise RpcError(INVALID_PARAMS, f"points must be an integer in [{MIN_CAL_POINTS}, "
+                                           f"{MAX_CAL_POINTS}], got {points!r}")
+        from zenpickd.calibration import grid_positions
+        try:
+            grid_positions(pts, **self.cfg.calibration_volume())
+        except ValueError as err:
+            raise RpcError(INVALID_PARAMS, f"points={pts}: {err}") from None
+        if self.devices is None:
+            raise RpcError(REFUSED, "devices not up")
+        cal = await self._run_job_rpc("calibrate", jobs.calibrate_job(self, pts))
+        return {"rms_m": cal.rms, "max_residual_m": cal.max_residual, "points": pts,
                 "path": str(self.cfg.calibration_path)}
 
-    async def _calibrate(self, points: int):
-        from zenpickd.calibrate import run_calibration
-
-        self._set_state(State.CALIBRATING)
-        d = self.devices
-        cal = await run_calibration(d.camera, d.gantry, d.gripper, d.plc, d.clock, n=points,
-                                    out_path=self.cfg.calibration_path)
-        self.calibration = cal
-        await self._build_planner()
-        log.info("calibrated", rms_m=cal.rms, max_residual_m=cal.max_residual)
-        return cal
+    async def _run_job_rpc(self, request: str, coro):
+        task = self._start_job(request, coro)
+        try:
+            return await asyncio.shield(task)
+        except asyncio.CancelledError:
+            if task.cancelled():
+                raise RpcError(REFUSED, f"{request} ended: "
+                                        f"{self.fault or 'stopped'}") from None
+            raise
+        except (DeviceError, PhaseTimeout) as err:
+            raise RpcError(REFUSED, f"{request} failed: {err}") from None
+        except Exception as err:
+            raise RpcError(REFUSED, f"{request} failed: {err}") from None
 
     async def rpc_model(self) -> dict:
-        m = self.models.current() if self.models is not None else None
+        m = self.training.current() if self.training is not None else None
         if m is None:
             return {"model": None, "note": "no model yet: stage-1 random handles"}
         return dict(m.manifest)
 
     async def rpc_mode(self, mode: str) -> dict:
-        if mode not in ("continuous", "clean"):
-            raise RpcError(REFUSED, f"mode {mode!r}: expected continuous or clean")
+        """Set the belt mode; a picking job applies it at its next safe point."""
+        if mode not in MODES:
+            raise RpcError(INVALID_PARAMS, f"mode {mode!r}: expected one of {list(MODES)}")
         self.mode = mode
-        if self.state is State.PICKING:
-            await self._apply_mode()
+        if self._picking is not None:
+            self._picking.wake()
         return {"mode": self.mode}
 
-    # -- progress display -------------------------------------------------------------
+    # -- progress display ---------------------------------------------------------------
     async def _progress(self) -> None:
         while True:
             await asyncio.sleep(0.5)
             sys.stderr.write("\r" + self._status_line().ljust(78))
             sys.stderr.flush()
-
-
-def _created(man: dict) -> float:
-    v = man.get("created_at")
-    if isinstance(v, int | float):
-        return float(v)
-    try:
-        from datetime import datetime
-
-        return datetime.fromisoformat(str(v)).timestamp()
-    except ValueError:
-        return time.time()

@@ -24,14 +24,16 @@ ROUND_EVENTS = {"model_published", "round_skipped", "round_failed", "waiting_for
 
 
 class TrainerLink:
-    def __init__(self, *, db: Path, models: Path, min_samples: int = 20,
-                 min_per_class: int = 3, keep: int = 5,
+    def __init__(self, *, db: Path, models: Path, schema_version: int | None = None,
+                 min_samples: int = 20, min_per_class: int = 3, keep: int = 5,
                  on_published: Callable[[dict], Awaitable[None]] | None = None,
                  python: str = sys.executable, stderr=None) -> None:
         self.argv = [python, "-m", "zenpickd.learning.trainer", "--db", str(db),
                      "--models", str(models), "--schedule", "stdin",
                      "--min-samples", str(min_samples), "--min-per-class", str(min_per_class),
                      "--keep", str(keep)]
+        if schema_version is not None:
+            self.argv += ["--schema-version", str(int(schema_version))]
         self.on_published = on_published
         self.stderr = stderr  # where the trainer's logs go (None: ours)
         self.state = "starting"

@@ -33,6 +33,9 @@ from zenpickd.logs import get_logger
 
 log = get_logger("zenpickd.learning.model")
 
+#: Threads a served model scores with (whatever the trainer fitted it with).
+SCORING_JOBS = 1
+
 CHECKS = (
     "manifest", "file", "checksum", "schema_version", "feature_length",
     "load", "estimator", "canary",
@@ -156,6 +159,10 @@ def validate(
             f"features, got {type(est).__name__} classes={classes} "
             f"n_features_in_={getattr(est, 'n_features_in_', None)}",
         )
+    if "n_jobs" in getattr(est, "get_params", dict)():
+        # the daemon scores in one thread, as tools/bench_perception.py measures it: the
+        # trainer's worker threads would compete with the event loop and the drivers
+        est.set_params(n_jobs=SCORING_JOBS)
     model = LoadedModel(int(manifest["model_version"]), dict(manifest), path, est)
     try:
         s = model.score(canary_vectors(feature_length))

@@ -59,6 +59,9 @@ MIGRATIONS: tuple[tuple[str, ...], ...] = (
         "UPDATE attempts SET slices_dtype = 'float16' WHERE slices IS NOT NULL",
         "CREATE INDEX attempts_schema ON attempts (schema_version, id)",
     ),
+    (  # 2 -> 3: the unknown flags beside the raw slices (to re-featurise with them)
+        "ALTER TABLE attempts ADD COLUMN unknown_slices BLOB",
+    ),
 )
 
 #: The schema version this code writes.
@@ -86,7 +89,9 @@ class Attempt:
 
     Handle in gantry coordinates (m, rad); ``features`` (F,) float32 of
     feature-schema ``schema_version``; ``slices`` the raw heightmap slices
-    (e.g. (3, 80, 39), m relative to the handle height) or None; ``score``
+    (e.g. (3, 80, 39), m relative to the handle height) or None;
+    ``unknown_slices`` the unknown flags of those cells (same shape, 0/1) or
+    None (stored only with ``slices``); ``score``
     and ``model_version`` at decision time (None when stage 1 chose);
     ``label`` SUCCESS/FAILURE; ``timings`` per phase (s); ``extra`` free JSON.
     """
@@ -102,6 +107,7 @@ class Attempt:
     label: int
     label_source: str = "opening_sensor"
     slices: np.ndarray | None = None
+    unknown_slices: np.ndarray | None = None
     score: float | None = None
     model_version: int | None = None
     clock_time: float = 0.0
@@ -144,6 +150,18 @@ def _migrate(con: sqlite3.Connection, path: Path) -> None:
 def _encode_slices(slices: np.ndarray) -> tuple[bytes, str]:
     a = np.ascontiguousarray(slices, dtype=SLICES_DTYPE)
     return zlib.compress(a.tobytes(), 6), ",".join(str(d) for d in a.shape)
+
+
+def _encode_flags(flags: np.ndarray) -> bytes:
+    return zlib.compress(np.packbits(np.asarray(flags, dtype=bool).ravel()).tobytes(), 6)
+
+
+def decode_flags(blob: bytes, shape: str) -> np.ndarray:
+    """Unknown flags back from their stored form, uint8 0/1 of ``shape``."""
+    dims = tuple(int(d) for d in shape.split(","))
+    n = int(np.prod(dims))
+    bits = np.unpackbits(np.frombuffer(zlib.decompress(blob), np.uint8), count=n)
+    return bits.reshape(dims)
 
 
 def decode_slices(blob: bytes, shape: str, dtype: str = SLICES_DTYPE) -> np.ndarray:
@@ -219,10 +237,15 @@ class AttemptStore:
             )
         if int(a.schema_version) < 0:
             raise ValueError(f"Attempt.schema_version: expected >= 0, got {a.schema_version}")
-        slices_blob = slices_shape = slices_dtype = None
+        slices_blob = slices_shape = slices_dtype = unknown_blob = None
         if a.slices is not None:
             slices_blob, slices_shape = _encode_slices(a.slices)
             slices_dtype = SLICES_DTYPE
+            if a.unknown_slices is not None:
+                if np.shape(a.unknown_slices) != np.shape(a.slices):
+                    raise ValueError(f"Attempt.unknown_slices: expected the slices' shape "
+                                     f"{np.shape(a.slices)}, got {np.shape(a.unknown_slices)}")
+                unknown_blob = _encode_flags(a.unknown_slices)
         row = (
             time.time() if a.wall_time is None else float(a.wall_time),
             float(a.clock_time),
@@ -233,13 +256,13 @@ class AttemptStore:
             None if a.score is None else float(a.score),
             None if a.model_version is None else int(a.model_version),
             int(a.label), a.label_source,
-            json.dumps(a.timings), json.dumps(a.extra),
+            json.dumps(a.timings), json.dumps(a.extra), unknown_blob,
         )
         cur = self._con.execute(
             "INSERT INTO attempts (wall_time, clock_time, x, y, z, angle, opening, extra,"
             " schema_version, feature_length, features, slices, slices_shape, slices_dtype,"
-            " score, model_version, label, label_source, timings, extra_json)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            " score, model_version, label, label_source, timings, extra_json, unknown_slices)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             row,
         )  # autocommit: the INSERT is its own transaction, committed when execute returns
         return int(cur.lastrowid)
@@ -286,6 +309,33 @@ class AttemptStore:
         y = np.fromiter((r[1] for r in rows), np.int8, len(rows))
         x = np.frombuffer(b"".join(r[3] for r in rows), dtype="<f4").reshape(len(rows), f)
         return x.astype(np.float32, copy=True), y, ids
+
+    def load_other_schemas(self, schema_version: int, after_id: int = 0,
+                           max_id: int | None = None) -> list[dict[str, Any]]:
+        """Attempts of every schema but ``schema_version`` with id in (after_id, max_id],
+        in id order, for re-featurising: dicts of id, label, opening, extra, z,
+        slices ((3, R, K) float32 or None), unknown ((3, R, K) uint8 or None)."""
+        q = ("SELECT id, label, opening, extra, z, slices, slices_shape, slices_dtype,"
+             " unknown_slices FROM attempts WHERE schema_version != ? AND id > ?")
+        args: list[int] = [int(schema_version), int(after_id)]
+        if max_id is not None:
+            q += " AND id <= ?"
+            args.append(int(max_id))
+        out = []
+        for r in self._con.execute(q + " ORDER BY id", args):
+            sl = None if r[5] is None else decode_slices(r[5], r[6], r[7] or SLICES_DTYPE)
+            unk = None if r[8] is None or r[5] is None else decode_flags(r[8], r[6])
+            out.append({"id": int(r[0]), "label": int(r[1]), "opening": float(r[2]),
+                        "extra": float(r[3]), "z": float(r[4]), "slices": sl, "unknown": unk})
+        return out
+
+    def load_unknown_slices(self, attempt_id: int) -> np.ndarray | None:
+        """The unknown flags of one attempt's raw slices (None if not stored)."""
+        r = self._con.execute("SELECT unknown_slices, slices_shape FROM attempts WHERE id = ?",
+                              (int(attempt_id),)).fetchone()
+        if r is None:
+            raise KeyError(f"attempt store {self.path}: no attempt {attempt_id}")
+        return None if r[0] is None else decode_flags(r[0], r[1])
 
     def load_slices(self, attempt_id: int) -> np.ndarray | None:
         """The raw heightmap slices of one attempt as float32 (None if not stored)."""

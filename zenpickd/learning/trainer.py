@@ -12,6 +12,12 @@ clock). A round with nothing new since the last one is skipped; no model is
 made until there are ``--min-samples`` attempts with ``--min-per-class`` of
 each outcome.
 
+Attempts stored under another feature schema (the cell switched a feature
+option, e.g. ``picking.use_unknown``) are re-featurised into this round's
+schema from their stored raw slices (and unknown flags; attempts stored
+without flags count their cells as known), so a switch never stops
+training; attempts without slices are left out (counted as ``skipped``).
+
 Protocol: stdout carries only JSON lines, one per event: ``started`` once,
 then one per round: ``model_published`` (``version``, ``path``,
 ``manifest``), ``round_skipped``, ``waiting_for_data`` or ``round_failed``
@@ -78,6 +84,11 @@ class Trainer:
             pass
         self._store: AttemptStore | None = None
         self.stop = threading.Event()
+        # re-featurised attempts of other schemas (they never change once stored)
+        self._other_x: list[np.ndarray] = []
+        self._other_y: list[np.ndarray] = []
+        self._other_last = 0
+        self.skipped = 0
 
     def _open(self) -> AttemptStore | None:
         if self._store is None and self.cfg.db.exists():
@@ -111,6 +122,10 @@ class Trainer:
             return {"event": "round_skipped", "reason": "nothing new", "max_attempt_id": max_id}
         t0 = time.perf_counter()
         x, y, _ = s.load_training(cfg.schema_version, max_id=max_id)
+        ox, oy = self._refeaturised(s, max_id)
+        if oy.size:
+            x = ox if y.size == 0 else np.concatenate([x, ox])
+            y = np.concatenate([y, oy])
         load_s = time.perf_counter() - t0
         self.last_id = max_id
         n, pos = int(y.shape[0]), int(y.sum())
@@ -135,6 +150,7 @@ class Trainer:
             "feature_schema_version": cfg.schema_version,
             "feature_length": int(x.shape[1]),
             "sample_count": n,
+            "refeaturised": int(oy.size),
             "positives": pos,
             "max_attempt_id": max_id,
             "oob_score": oob,
@@ -152,6 +168,45 @@ class Trainer:
                  publish_s=round(time.perf_counter() - t2, 3), bytes=manifest["file_bytes"])
         return {"event": "model_published", "version": manifest["model_version"],
                 "path": str(path), "manifest": manifest}
+
+    def _refeaturised(self, s: AttemptStore, max_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Features in this round's schema of every other-schema attempt up to
+        ``max_id`` (cached: only attempts new since the last round are computed)."""
+        from zenpickd.perception.features import (
+            SCHEMAS,
+            feature_length,
+            featurize,
+            schema_config,
+        )
+        from zenpickd.perception.handles_types import Handles
+
+        if self.cfg.schema_version not in SCHEMAS:   # not a feature layout of ours
+            return np.zeros((0, 0), np.float32), np.zeros(0, np.int8)
+        fcfg = schema_config(self.cfg.schema_version)
+        rows = s.load_other_schemas(self.cfg.schema_version, self._other_last, max_id)
+        self._other_last = max(self._other_last, max_id)
+        keep = [r for r in rows if r["slices"] is not None
+                and r["slices"].shape == (3, fcfg.slice_rows, fcfg.slice_cols)]
+        self.skipped += len(rows) - len(keep)
+        if len(rows) > len(keep):
+            log.info("attempts_without_usable_slices", skipped=len(rows) - len(keep),
+                     schema_version=self.cfg.schema_version)
+        for i in range(0, len(keep), 512):
+            part = keep[i:i + 512]
+            z = np.zeros(len(part))
+            h = Handles(x=z, y=z, z=[r["z"] for r in part], angle=z,
+                        opening=[r["opening"] for r in part], extra=[r["extra"] for r in part],
+                        weight=z)
+            sl = np.stack([r["slices"] for r in part])
+            unk = None
+            if fcfg.use_unknown:
+                unk = np.stack([r["unknown"] if r["unknown"] is not None
+                                else np.zeros(sl.shape[1:], np.uint8) for r in part])
+            self._other_x.append(featurize(sl, h, fcfg, unknown_slices=unk))
+            self._other_y.append(np.array([r["label"] for r in part], np.int8))
+        if not self._other_y:
+            return np.zeros((0, feature_length(fcfg)), np.float32), np.zeros(0, np.int8)
+        return np.concatenate(self._other_x), np.concatenate(self._other_y)
 
     def close(self) -> None:
         if self._store is not None:
@@ -215,10 +270,10 @@ def run(trainer: Trainer, schedule: str, interval: float, n: int, poll: float) -
 
 def _default_schema_version() -> int | None:
     try:
-        from zenpickd.perception.features import FEATURE_SCHEMA_VERSION
+        from zenpickd.perception.features import schema_version
     except ImportError:
         return None
-    return int(FEATURE_SCHEMA_VERSION)
+    return int(schema_version())
 
 
 def main(argv: list[str] | None = None) -> int:

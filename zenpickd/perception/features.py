@@ -19,7 +19,7 @@ Heights are bilinear in the heightmap (edge cells repeated outside the grid)
 minus the handle height z; the unknown mask is sampled at the nearest cell
 and is 1 outside the grid.
 
-Features per candidate (``FEATURE_SCHEMA_VERSION`` names this layout): each
+Features per candidate (``schema_version(cfg)`` names the layout): each
 slice is block-averaged by ``downsample`` (the columns padded by repeating
 the last one), transformed by the DTCWT (``nlevels``), and contributes
 |highpass| of every level (row-major, (h_l, w_l, 6)) then the lowpass; after
@@ -41,16 +41,32 @@ from zenpickd.perception.wavelets import forward_batch
 
 __all__ = [
     "FEATURE_SCHEMA_VERSION",
+    "SCHEMAS",
     "CandidateSlices",
     "FeatureConfig",
     "compute_features",
     "extract_slices",
     "feature_length",
     "featurize",
+    "schema_config",
+    "schema_version",
 ]
 
 FEATURE_SCHEMA_VERSION: int = 1
-"""Bump whenever the feature layout or its defaults change."""
+"""The default layout's version (``schema_version(FeatureConfig())``)."""
+
+#: The fields of FeatureConfig that shape the vector (finger_thickness only
+#: moves where the finger slices are cut; it is the gripper's, not the layout's).
+LAYOUT_FIELDS = ("slice_rows", "slice_cols", "pixel", "downsample", "nlevels", "biort",
+                 "qshift", "use_unknown")
+
+#: Every feature layout a model or a stored attempt can have, by version: the
+#: values of LAYOUT_FIELDS that differ from FeatureConfig's defaults. A new
+#: layout gets a new number here; a number never changes its meaning.
+SCHEMAS: dict[int, dict] = {
+    1: {},                       # 1353 values: 3 slices x 450, then opening, extra, z
+    2: {"use_unknown": True},    # 1953 values: schema 1 with 3 x 200 unknown fractions
+}
 
 N_SLICES = 3    # left finger, centre, right finger
 
@@ -100,6 +116,29 @@ class FeatureConfig:
         """(rows, cols) of a slice after block averaging."""
         d = self.downsample
         return self.slice_rows // d, -(-self.slice_cols // d)
+
+
+def _layout_key(cfg: FeatureConfig) -> dict:
+    base = FeatureConfig()
+    return {f: getattr(cfg, f) for f in LAYOUT_FIELDS if getattr(cfg, f) != getattr(base, f)}
+
+
+def schema_version(cfg: FeatureConfig = FeatureConfig()) -> int:
+    """The version that names ``cfg``'s layout (``SCHEMAS``); ValueError for a
+    layout without one (give it a number in SCHEMAS first)."""
+    key = _layout_key(cfg)
+    for v, fields in SCHEMAS.items():
+        if fields == key:
+            return v
+    raise ValueError(f"feature layout {key} has no schema version: add it to "
+                     "zenpickd.perception.features.SCHEMAS")
+
+
+def schema_config(version: int) -> FeatureConfig:
+    """The FeatureConfig of schema ``version``; ValueError if unknown."""
+    if version not in SCHEMAS:
+        raise ValueError(f"feature schema {version} unknown; known: {sorted(SCHEMAS)}")
+    return FeatureConfig(**SCHEMAS[version])
 
 
 @lru_cache(maxsize=16)

@@ -12,6 +12,7 @@ still send.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import time
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +25,12 @@ from zenpickd.picking import PickResult
 from zenpickd.states import Job
 
 log = get_logger("zenpickd.jobs")
+
+#: The job a piece of code runs for ("job-start-3"), or None outside jobs: set
+#: by the supervisor when a job begins and inherited by every task the job
+#: spawns, so a device-side record can tell which job sent a command.
+MOTION_OWNER: contextvars.ContextVar[str | None] = contextvars.ContextVar("motion_owner",
+                                                                         default=None)
 
 
 class PickingJob:

@@ -84,6 +84,7 @@ class Supervisor:
                                              lag_fault=cfg.watchdog.lag_fault)
         self._stop = asyncio.Event()
         self._job_task: asyncio.Task | None = None
+        self._jobs_started = 0
         self._picking: jobs.PickingJob | None = None
         self._safe_stopping = False
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
@@ -297,8 +298,7 @@ class Supervisor:
         if self._picking is not None and self._job_task is not None:
             self._picking.stop_requested = True
             self._picking.wake()
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(asyncio.shield(self._job_task), 10.0)
+            await asyncio.wait({self._job_task}, timeout=10.0)
         if self.state.machine is not Machine.STOPPING:
             self.state.apply("shutdown")
         await self._cancel_job()
@@ -354,12 +354,13 @@ class Supervisor:
             if self.picker is not None:
                 self.picker.abort()
             job = self._job_task
+            if job is asyncio.current_task():
+                job = None                         # the job itself failed: it ends by raising
             if job is not None and not job.done():
                 job.cancel()
             await self._halt_all(reason)
             if job is not None:
-                with contextlib.suppress(BaseException):
-                    await asyncio.wait_for(asyncio.shield(job), 5.0)
+                await asyncio.wait({job}, timeout=5.0)
             if self.cfg.cell.exit_on_fault:
                 self.exit_code = 1
                 self.request_stop(f"fault: {reason}")
@@ -386,12 +387,17 @@ class Supervisor:
         except BaseException:
             coro.close()
             raise
-        task = asyncio.create_task(self._job_body(coro), name=f"job-{request}")
+        self._jobs_started += 1
+        name = f"job-{request}-{self._jobs_started}"
+        task = asyncio.create_task(self._job_body(name, coro), name=name)
         task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved
+        task.add_done_callback(lambda t: coro.close())  # cancelled before it ran
+        task.add_done_callback(self._job_finished)      # ... its finally never ran
         self._job_task = task
         return task
 
-    async def _job_body(self, coro):
+    async def _job_body(self, name: str, coro):
+        jobs.MOTION_OWNER.set(name)
         try:
             return await coro
         except asyncio.CancelledError:
@@ -407,11 +413,15 @@ class Supervisor:
             await self.safe_stop(f"job crashed: {err!r}")
             raise
         finally:
-            if self._job_task is asyncio.current_task():
-                self._job_task = None
-                self._picking = None
-                if self.state.allowed("job_done"):
-                    self.state.apply("job_done")
+            self._job_finished(asyncio.current_task())
+
+    def _job_finished(self, task) -> None:
+        """The job ``task`` has ended (idempotent): no job owns motion now."""
+        if self._job_task is task:
+            self._job_task = None
+            self._picking = None
+            if self.state.allowed("job_done"):
+                self.state.apply("job_done")
 
     async def _run_job(self, request: str, coro):
         """Start a job and wait for it; its errors reach the caller."""
@@ -424,8 +434,7 @@ class Supervisor:
         task.cancel()
         if self.picker is not None:
             self.picker.abort()
-        with contextlib.suppress(BaseException):
-            await asyncio.wait_for(asyncio.shield(task), 5.0)
+        await asyncio.wait({task}, timeout=5.0)
         if self.devices is not None:
             for dev in self.motion_devices:    # a cancelled move may still be running
                 with contextlib.suppress(Exception):

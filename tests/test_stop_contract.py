@@ -1,0 +1,253 @@
+"""The stop contract: a safe stop at any phase of a pick leaves nothing moving,
+no command reaches a device until a person resets, and the reset moves
+nothing by itself.
+
+The daemon is the real Supervisor with the sim backends on the kinematic
+cell (tests/cellkit.py); the devices record every command they receive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from cellkit import kinematic_supervisor
+
+from zenpickd.jobs import MOTION_OWNER
+from zenpickd.picking import Phase
+
+pytestmark = pytest.mark.timeout(120)
+
+PICK_PHASES = [Phase.CAPTURE, Phase.PLAN, Phase.APPROACH, Phase.DESCEND, Phase.CLOSE,
+               Phase.LIFT, Phase.VERIFY, Phase.THROW]
+
+
+async def _up(sup):
+    run = asyncio.create_task(sup.run())
+    for _ in range(2000):
+        if sup.state.label == "idle":
+            return run
+        await asyncio.sleep(0.005)
+    raise AssertionError(f"daemon not idle: {sup.state.label} ({sup.fault})")
+
+
+async def _until(pred, what: str, timeout: float = 20.0):
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    while not pred():
+        if loop.time() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.002)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.02], ids=["at-start", "inside"])
+@pytest.mark.parametrize("phase", PICK_PHASES, ids=[p.value for p in PICK_PHASES])
+def test_safe_stop_in_every_phase_leaves_no_motion_after_it(tmp_path, phase, delay):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, p_hold=1.0)   # every pick holds: all phases
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        at_fault: list[int] = []
+        sup.state.listeners.append(
+            lambda t: at_fault.append(len(world.commands)) if t.request == "fault" else None)
+        loop = asyncio.get_running_loop()
+
+        def inject(p):
+            if p is phase and not at_fault:
+                loop.call_later(delay, lambda: loop.create_task(
+                    sup.safe_stop(f"injected in {p.value}")))
+
+        await sup.rpc_start()
+        await _until(lambda: sup.picker is not None, "picker")
+        sup.picker.on_phase.append(inject)
+        await _until(lambda: at_fault, f"the fault in {phase.value}")
+        await _until(lambda: sup._job_task is None, "the job to end")
+        n = at_fault[0]
+        with world.lock:
+            pose = dict(world.gantry.position)
+        # let simulated time pass: nothing moves, nothing is sent
+        await sup.devices.clock.sleep(3.0)
+        after = world.commands[n:]
+        assert after == [], f"commands after the stop in {phase.value}: {after}"
+        assert not world.gantry.moving and world.gantry.position == pose
+        assert world.belt_speed == 0.0
+        assert sup.state.label == "fault" and sup.fault == f"injected in {phase.value}"
+        # every device refuses, naming the latch
+        st = await sup.rpc_status()
+        for name in ("gantry", "gripper", "plc"):
+            assert st["drivers"][name]["latched"] == f"injected in {phase.value}"
+        # a reset moves nothing by itself
+        await sup.rpc_estop_reset()
+        await sup.devices.clock.sleep(1.0)
+        assert world.commands[n:] == [] and sup.state.label == "idle"
+        # and picking starts again
+        await sup.rpc_start()
+        await _until(lambda: len(world.commands) > n, "motion after the restart")
+        await sup.rpc_stop()
+        sup.request_stop()
+        assert await run == 0
+
+    asyncio.run(main())
+
+
+def test_calibrate_refused_in_fault_and_cannot_clear_it(tmp_path):
+    async def main():
+        sup, _ = kinematic_supervisor(tmp_path)
+        run = await _up(sup)
+        await sup.safe_stop("test fault")
+        from zenpickd.control import RpcError
+        for call in (sup.rpc_calibrate(), sup.rpc_home(), sup.rpc_pause(), sup.rpc_resume()):
+            with pytest.raises(RpcError, match="refused in fault: reset first"):
+                await call
+        assert sup.state.label == "fault" and sup.fault == "test fault"
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_a_fault_during_calibration_ends_in_fault_not_idle(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path)
+        run = await _up(sup)
+        cal = asyncio.create_task(sup.rpc_calibrate())
+        await _until(lambda: sup.state.label == "calibrating", "calibrating")
+        await sup.devices.clock.sleep(0.5)
+        world.estop = True                               # the monitor sees it
+        await _until(lambda: sup.state.label == "fault", "fault")
+        from zenpickd.control import RpcError
+        with pytest.raises(RpcError, match=r"calibrate (ended|failed): .*e-stop active"):
+            await cal
+        await sup.devices.clock.sleep(1.0)
+        assert sup.state.label == "fault"                # calibrate did not restore idle
+        with pytest.raises(RpcError, match="e-stop still active"):
+            await sup.rpc_start()                        # start resets only after the checks
+        world.estop = False
+        assert (await sup.rpc_start())["state"] == "picking"
+        await sup.rpc_stop()
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_pause_waits_for_the_pick_and_calibrate_is_refused_while_paused(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, p_hold=1.0)
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        await sup.rpc_start()
+        await _until(lambda: sup.picker is not None and sup.picker.phase is Phase.DESCEND,
+                     "a pick in flight")
+        out = await sup.rpc_pause()
+        assert out == {"state": "paused"}
+        n = len(world.commands)
+        from zenpickd.control import RpcError
+        with pytest.raises(RpcError, match="calibrate needs state idle, not paused"):
+            await sup.rpc_calibrate()
+        await sup.devices.clock.sleep(2.0)
+        assert world.commands[n:] == []                  # paused: nothing moves
+        await sup.rpc_resume()
+        await _until(lambda: len(world.commands) > n, "picking again")
+        stop = await sup.rpc_stop()
+        assert stop == {"state": "idle"}
+        # the stopped job parked at gantry.park, as its last command
+        last = [c for c in world.commands if c.kind == "gantry"][-1]
+        park = {"x": 0.75, "y": 1.3, "z": 0.6, "yaw": last.value["yaw"]}
+        assert last.value == pytest.approx(park)
+        owners = {c.task for c in world.commands}
+        assert all(o and o.startswith("job-") for o in owners), owners
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_unhomed_gantry_waits_for_home_when_home_on_start_is_off(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, gantry={"home_on_start": False})
+        run = await _up(sup)
+        st = await sup.rpc_status()
+        assert st["state"] == "idle" and st["homed"] is False
+        assert world.commands == []                      # nothing moved at start
+        out = await sup.rpc_home()
+        assert out["homed"] is True and sup.state.label == "idle"
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def _record_world(world) -> list:
+    """Wrap the pybullet world's motion entry points to record what reaches them."""
+    log: list = []
+    g = world.gantry
+    cmd, grip, belt = g.command, world.set_gripper_opening, world.set_belt_speed
+
+    def command(target, speed=1.0):
+        log.append(("gantry", dict(target), MOTION_OWNER.get()))
+        return cmd(target, speed)
+
+    def set_gripper_opening(w):
+        log.append(("gripper", w, MOTION_OWNER.get()))
+        return grip(w)
+
+    def set_belt_speed(v):
+        if v > 0:
+            log.append(("belt", v, MOTION_OWNER.get()))
+        return belt(v)
+
+    g.command, world.set_gripper_opening, world.set_belt_speed = (command, set_gripper_opening,
+                                                                  set_belt_speed)
+    return log
+
+
+@pytest.mark.parametrize("phase", PICK_PHASES, ids=[p.value for p in PICK_PHASES])
+def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
+    from pathlib import Path
+
+    from zenpickd import config as cfgmod
+    from zenpickd.calibration import ProjectiveCalibration
+    from zenpickd.supervisor import Supervisor
+    from zenpickd.wiring import build_devices
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = cfgmod.load(root / "config" / "sim.toml", {
+        "cell": {"state_dir": str(tmp_path / "s"), "runtime_dir": str(tmp_path / "r"),
+                 "autostart": False},
+        "learning": {"schedule": "never"}, "sim": {"objects": 25, "seed": 3},
+        "picking": {"low_score": 0.0}})
+
+    async def main():
+        devices = await asyncio.to_thread(build_devices, cfg)
+        world = devices.world
+        cfg.cell.state_dir.mkdir(parents=True)
+        ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
+                              max_residual=0.0).save(cfg.calibration_path)
+        log = _record_world(world)
+        sup = Supervisor(cfg, devices=devices)
+        run = asyncio.create_task(sup.run())
+        await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 120)
+        seen: list[int] = []
+        sup.state.listeners.append(
+            lambda t: seen.append(len(log)) if t.request == "fault" else None)
+        loop = asyncio.get_running_loop()
+        sup.picker.on_phase.append(lambda p: p is phase and not seen and loop.create_task(
+            sup.safe_stop(f"injected in {p.value}")))
+        await sup.rpc_start()
+        # a pick that never reaches the phase (nothing held) just goes on to the next
+        await _until(lambda: seen, f"a fault in {phase.value}", 150)
+        await _until(lambda: sup._job_task is None, "the job to end")
+        n = seen[0]
+        with world.lock:
+            pose = dict(world.gantry.position)
+        await sup.devices.clock.sleep(2.0)
+        assert log[n:] == [], f"after the stop in {phase.value}: {log[n:]}"
+        assert not world.gantry.moving
+        assert world.gantry.position == pytest.approx(pose, abs=1e-9)
+        assert world.belt_speed == 0.0
+        sup.request_stop()
+        assert await run == 0
+        world.close()
+
+    asyncio.run(main())

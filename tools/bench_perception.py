@@ -6,7 +6,10 @@ shadows) of a random pile of boxes over the 1.5 x 1.0 m working area
 feature length with a learnable synthetic label (made with the trainer's
 ``make_forest`` settings unless overridden by flags). Reports the median
 over --runs decisions of every stage, the decision scoring every closed
-handle, and the batched DTCWT against one ``dtcwt`` call per image.
+handle, the batched DTCWT against one ``dtcwt`` call per image, and the
+event loop's lag while decisions run in an executor thread as in the
+daemon (a 1 ms ticker on the loop; ``loop_lag_ms_p99``: the drivers'
+heartbeats and dead-man feeds share that loop).
 
 Prints a table, then ONE JSON line of figures (milliseconds unless named).
 """
@@ -69,6 +72,38 @@ def train_model(n_features: int, args):
     model.fit(x, y)
     model.set_params(n_jobs=args.predict_jobs)
     return model, source
+
+
+def loop_lag(planner, depth, model, runs: int, tick: float = 0.001) -> dict:
+    """Lag of an asyncio loop (ms beyond each ``tick`` sleep) while ``runs``
+    decisions run back to back in a one-thread executor, as in the daemon."""
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    async def measure():
+        pool = ThreadPoolExecutor(1)
+        loop = asyncio.get_running_loop()
+        lags: list[float] = []
+        done = asyncio.Event()
+
+        async def ticker():
+            while not done.is_set():
+                t0 = time.perf_counter()
+                await asyncio.sleep(tick)
+                lags.append(max(0.0, time.perf_counter() - t0 - tick))
+
+        task = asyncio.create_task(ticker())
+        rng = np.random.default_rng(1)
+        for _ in range(runs):
+            await loop.run_in_executor(pool, planner.plan, depth, model, rng)
+        done.set()
+        await task
+        pool.shutdown()
+        return lags
+
+    lags = np.array(asyncio.run(measure())) * 1e3
+    return {"p50": float(np.percentile(lags, 50)), "p99": float(np.percentile(lags, 99)),
+            "max": float(lags.max()), "samples": int(lags.size)}
 
 
 def dtcwt_speedup(shape: tuple[int, int], n: int, nlevels: int, runs: int) -> dict:
@@ -140,6 +175,7 @@ def main(argv=None) -> int:
         all_n = len(pa.candidates)
     all_ms = 1e3 * statistics.median(all_t) if all_t else None
 
+    lag = loop_lag(planner, depth, model, max(args.runs, 5))
     ratios = [dtcwt_speedup(cfg.small_shape, args.dtcwt_n, cfg.nlevels, max(args.runs, 5)),
               dtcwt_speedup((40, 20), args.dtcwt_n, cfg.nlevels, max(args.runs, 5))]
 
@@ -153,6 +189,8 @@ def main(argv=None) -> int:
         a = 1e3 * statistics.median(all_stage[s]) if all_t else float("nan")
         print(f"{s:<12}{med[s]:>20.2f}{a:>26.1f}")
     print(f"\nall handles: {all_n} candidates")
+    print(f"\nevent-loop lag while planning in a thread ({lag['samples']} ticks of 1 ms): "
+          f"p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.1f} ms")
     print(f"\n{'DTCWT image':<14}{'dtcwt ms/img':>14}{'batch ms':>10}{'speedup':>9}"
           f"   (N = {args.dtcwt_n}, {cfg.nlevels} levels)")
     for r in ratios:
@@ -168,6 +206,9 @@ def main(argv=None) -> int:
         "sample_ms": round(med["sample"], 2),
         "features_ms": round(med["features"], 2),
         "score_ms": round(med["score"], 2),
+        "loop_lag_ms_p99": round(lag["p99"], 2),
+        "loop_lag_ms_max": round(lag["max"], 1),
+        "predict_jobs": args.predict_jobs,
         "candidates": int(statistics.median(n_cand)),
         "closed_handles": int(n_handles),
         "all_candidates": int(all_n),

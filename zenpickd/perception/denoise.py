@@ -13,7 +13,7 @@ import numpy as np
 __all__ = ["median3"]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _median3(src, dst):  # pragma: no cover - compiled
     ny, nx = src.shape
     w = np.empty(9, src.dtype)

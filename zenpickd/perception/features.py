@@ -161,7 +161,7 @@ def feature_length(cfg: FeatureConfig = FeatureConfig()) -> int:
 # ----------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _sample_strips(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
                    row_lo, row_hi, out_h, out_u, out_hc, out_uc):  # pragma: no cover - compiled
     """Bilinear heights and nearest-cell unknown flags on rotated strips.
@@ -220,7 +220,7 @@ def _sample_strips(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pi
                 out_uc[s, r, b] = acc_u * inv_d
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cut_blocks(hc, strip, row0, z, d, n_out, out):  # pragma: no cover - compiled
     """Row-block means of each candidate's slice windows, minus z.
 
@@ -241,7 +241,7 @@ def _cut_blocks(hc, strip, row0, z, d, n_out, out):  # pragma: no cover - compil
                     out[n, k, i, j] = acc * inv_d - z[n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _magnitudes_into(h, out, col0, stride):  # pragma: no cover - compiled
     """out[n, col0 + k * stride + m] = |h[n, k, m]|, h (N, 3, M) as (N, 3, 2M) floats."""
     for n in range(h.shape[0]):

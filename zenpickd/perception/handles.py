@@ -50,7 +50,7 @@ def closed_handles_on_line_reference(h) -> np.ndarray:
     return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _line_pairs(h, stack, cover, out0, out1, outm, n):
     """Append the closed handles of h to out0/out1 from index n; returns new n.
 
@@ -85,7 +85,7 @@ def _line_pairs(h, stack, cover, out0, out1, outm, n):
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _closed_handles_nb(h, min_rise):
     n = h.size
     stack = np.empty(max(n, 1), np.int64)
@@ -122,7 +122,7 @@ def closed_handles_on_line(h, *, min_rise: float = 0.0) -> np.ndarray:
     return _closed_handles_nb(a, float(min_rise))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _max_across(src, dst, work, R, S, W):
     """dst[r, s] = max(src[r - W//2 .. r + W//2, s]) (row-major R x S), OFF_MAP
     where the window leaves the image. Windows double (1, 2, 4, ...) so a
@@ -153,7 +153,7 @@ def _max_across(src, dst, work, R, S, W):
             dst[r * S + s] = a if a > b else b
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight,
                 min_rise, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
     """Closed handles over every row of rotated heightmap a, written from
@@ -216,7 +216,7 @@ def _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_w
     return n - base
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight, min_rise,
               o_row, o_s0, o_s1, o_h0, o_h1, o_w, counts):
     """Every closed handle of every rotated heightmap: angle a's handles are

@@ -35,7 +35,7 @@ from zenpickd.calibration import ProjectiveCalibration
 from zenpickd.perception.grid import Grid
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _project_points(depth, p0, cvec, x0, y0, cell, ny, nx, max_height, top, count):
     h, w = depth.shape
     for v in range(h):
@@ -66,7 +66,7 @@ def _project_points(depth, p0, cvec, x0, y0, cell, ny, nx, max_height, top, coun
             count[i, j] += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _column_f(depth, a, b, z, depth_tol, noise_coeff):
     """(f, tol) at height z of a column: f = predicted - observed depth (m);
     f = +inf where the point is out of view or its pixel is invalid."""
@@ -99,7 +99,7 @@ def _column_f(depth, a, b, z, depth_tol, noise_coeff):
     return zp - d, depth_tol + 3.0 * noise_coeff * d * d
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_unsampled(depth, cell_a, b, count, top, unknown, max_height, depth_tol,
                     noise_coeff, n_iter, scan_dz):
     ny, nx = count.shape

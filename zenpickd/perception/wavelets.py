@@ -234,7 +234,7 @@ def _plan(h: int, w: int, nlevels: int, biort: str, qshift: str) -> _Plan:
 # The transform
 # ----------------------------------------------------------------------------
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _quads_to_complex(hor, diag, ver, out):  # pragma: no cover - compiled
     """Complex band pairs from quads of the band products.
 

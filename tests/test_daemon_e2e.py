@@ -158,3 +158,23 @@ def test_learns_swaps_stops_and_resumes(tmp):
             d2.proc.kill()
     ok, n = _integrity(d2.state / "attempts.sqlite")
     assert ok == "ok" and n >= stored + 2
+
+
+def test_switching_use_unknown_on_a_cell_with_data_keeps_training(tmp):
+    """The attempts of the runs above have feature schema 1; with the unknown mask
+    switched on (schema 2) the trainer re-featurises them and a schema-2 model is
+    in use within two rounds."""
+    d = Daemon(tmp, "--set", "picking.use_unknown=true")
+    try:
+        st = d.wait_for(lambda s: s["state"] == "idle", 120, "idle")
+        assert st["attempts_stored"] >= 40 and st["training"]["schema_version"] == 2
+        d.call("start")
+        st = d.wait_for(lambda s: (s["model"] or {}).get("schema_version") == 2
+                        or s["training"]["rounds"] >= 3, 300, "a schema-2 model")
+        assert st["model"]["schema_version"] == 2, st["training"]
+        assert st["training"]["rounds"] <= 2, st["training"]
+        assert st["training"]["last_failure"] is None, st["training"]
+        assert d.terminate() == 0
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()

@@ -259,3 +259,57 @@ def test_sigkill_while_publishing_never_exposes_a_partial_model(tmp_path):
     assert watcher.last_refusal is None  # it never saw a half-written file
     with pytest.raises(ManifestError):
         pub.read_manifest(tmp_path)  # (sanity: the helper raises where there is none)
+
+
+def _real_attempts(store: AttemptStore, n: int, seed: int, schema: int, with_flags: bool):
+    """n attempts with real raw slices (and, if asked, unknown flags), recorded under
+    ``schema`` with that schema's features; success iff the centre slice rises."""
+    from zenpickd.perception.features import featurize, schema_config
+    from zenpickd.perception.handles_types import Handles
+
+    cfg = schema_config(schema)
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        label = int(rng.random() < 0.5)
+        sl = rng.normal(0, 0.002, (1, 3, 80, 39)).astype(np.float32)
+        if label:
+            sl[0, 1, 30:50, 10:30] += 0.05
+        unk = (rng.random((1, 3, 80, 39)) < 0.1).astype(np.uint8)
+        z = np.zeros(1)
+        h = Handles(x=z, y=z, z=[0.03], angle=z, opening=[0.08], extra=[0.02], weight=z)
+        f = featurize(sl, h, cfg, unknown_slices=unk if cfg.use_unknown else None)[0]
+        store.record(Attempt(x=0, y=0, z=0.03, angle=0, opening=0.08, extra_opening=0.02,
+                             features=f, schema_version=schema, label=label, slices=sl[0],
+                             unknown_slices=unk[0] if with_flags else None))
+
+
+@pytest.mark.parametrize("with_flags", [True, False], ids=["flags-stored", "no-flags"])
+def test_switching_the_feature_schema_refeaturises_old_attempts(tmp_path, with_flags):
+    """A cell that switches picking.use_unknown (schema 1 -> 2) keeps training: the
+    first round on schema 2 re-featurises the schema-1 attempts from their slices."""
+    from zenpickd.perception.features import feature_length, schema_config
+
+    s = AttemptStore(tmp_path / "a.db")
+    _real_attempts(s, 60, seed=1, schema=1, with_flags=with_flags)
+    t = Trainer(TrainerConfig(db=tmp_path / "a.db", models=tmp_path / "m", schema_version=2))
+    ev = t.round()
+    assert ev["event"] == "model_published", ev
+    man = ev["manifest"]
+    assert man["feature_schema_version"] == 2
+    assert man["feature_length"] == feature_length(schema_config(2)) == 1953
+    assert man["sample_count"] == 60 and man["refeaturised"] == 60
+    model = validate(tmp_path / "m", 2, 1953)          # what the daemon would load
+    # new attempts of schema 2 join the re-featurised ones; only new ones are computed
+    _real_attempts(s, 10, seed=2, schema=2, with_flags=True)
+    ev = t.round()
+    assert ev["event"] == "model_published" and ev["manifest"]["sample_count"] == 70
+    assert ev["manifest"]["refeaturised"] == 60
+    # and it learned something from the re-featurised rows
+    s2 = AttemptStore(tmp_path / "b.db")
+    _real_attempts(s2, 40, seed=3, schema=2, with_flags=True)
+    x, y, _ = s2.load_training(2)
+    p = model.score(x)
+    assert p[y == 1].mean() > p[y == 0].mean() + 0.2
+    s.close()
+    s2.close()
+    t.close()

@@ -32,6 +32,7 @@ class Training:
         self.trainer: TrainerLink | None = None
         self.stderr = stderr
         self.swaps = 0
+        self.rounds = 0
         self.last_round: dict[str, Any] | None = None
         self.last_failure: dict[str, Any] | None = None
         self._seen = None
@@ -43,6 +44,7 @@ class Training:
         runs it as a supervised task)."""
         self._attempts_at_last = attempts
         await asyncio.get_running_loop().run_in_executor(None, self.models.refresh)
+        self._seen = self.models.last_refusal   # a stale model is no round's failure
         if self.lc.schedule == "never":
             return
         self.trainer = TrainerLink(
@@ -69,6 +71,7 @@ class Training:
 
     def _round_done(self, msg: dict) -> None:
         self.last_round = msg
+        self.rounds += 1
         if msg.get("event") == "round_failed":
             self._failed(msg)
 
@@ -99,6 +102,7 @@ class Training:
             return {}
         man = m.manifest
         return {"version": m.version, "samples": man.get("sample_count"),
+                "schema_version": man.get("feature_schema_version"),
                 "age_s": time.time() - _created(man),
                 "score": man.get("oob_score", man.get("score"))}
 
@@ -108,6 +112,7 @@ class Training:
             "state": self.trainer.state if self.trainer else "off",
             "restarts": self.trainer.restarts if self.trainer else 0,
             "schema_version": self.schema_version,
+            "rounds": self.rounds,
             "last_round": (self.last_round or {}).get("event"),
             "last_failure": self.last_failure,
             "model_refused": None if refusal is None else str(refusal),

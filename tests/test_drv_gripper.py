@@ -11,7 +11,7 @@ from realtime import aio, running
 from drivers.emulators.cia401 import Cia401Gripper
 from drivers.emulators.modbus_plc import ModbusPlcEmulator
 from drivers.emulators.standin import KinematicCell
-from drivers.errors import DeviceLost
+from drivers.errors import DeviceLatched, DeviceLost, DeviceRefused
 from drivers.gripper.canopen401 import Canopen401Gripper
 from drivers.gripper.plc import PlcGripper
 from drivers.gripper.settle import Settle
@@ -91,9 +91,10 @@ async def test_canopen401_silent_node_is_lost(io_node):
     await g.close()
 
 
+@pytest.mark.parametrize("scan_time", [0.01, 0.05], ids=["scan10ms", "scan50ms"])
 @aio
-async def test_plc_gripper_follows_and_is_blocked(cell):
-    emu = ModbusPlcEmulator(cell)
+async def test_plc_gripper_follows_and_is_blocked(cell, scan_time):
+    emu = ModbusPlcEmulator(cell, scan_time=scan_time)
     emu.start()
     plc = ModbusPlc("127.0.0.1", emu.port, backoff=Backoff(first=0.02, cap=0.1))
     g = PlcGripper(plc)
@@ -103,9 +104,47 @@ async def test_plc_gripper_follows_and_is_blocked(cell):
         with cell.lock:
             cell.object_width = 0.08
         assert await g.set_opening(0.0) == pytest.approx(0.08, abs=1e-3)
+        assert [w.value for w in emu.gripper_commands] == [20000, 0]
         emu.stop()
         with pytest.raises(DeviceLost, match=r"^gripper: via plc:"):
             await g.opening()
     finally:
         await plc.close()
+        emu.stop()
+
+
+@aio
+async def test_plc_gripper_stop_latches_no_command_reaches_the_plc(cell):
+    emu = ModbusPlcEmulator(cell)
+    emu.start()
+    g = PlcGripper(host="127.0.0.1", port=emu.port)
+    try:
+        await g.connect()
+        assert await g.set_opening(0.1) == pytest.approx(0.1, abs=1e-3)
+        await g.stop("e-stop")
+        with pytest.raises(DeviceLatched, match=r"^gripper: opening 0.2 m refused: stop latched"):
+            await g.set_opening(0.2)
+        await asyncio.sleep(0.1)
+        assert [w.value for w in emu.gripper_commands] == [10000]   # a stop opens nothing
+        assert await g.opening() == pytest.approx(0.1, abs=1e-3)
+        g.release()
+        assert await g.set_opening(0.2) == pytest.approx(0.2, abs=1e-3)
+        cmds = emu.gripper_commands
+        assert [w.value for w in cmds] == [10000, 20000] and cmds[0].t < cmds[1].t
+    finally:
+        await g.close()
+        emu.stop()
+
+
+@aio
+async def test_plc_gripper_refuses_a_plc_of_another_map_version(cell):
+    emu = ModbusPlcEmulator(cell, map_version=1)
+    emu.start()
+    g = PlcGripper(host="127.0.0.1", port=emu.port)
+    try:
+        with pytest.raises(DeviceRefused, match=r"^gripper: via gripper.plc: register map "
+                                                r"version unreadable"):
+            await g.connect()
+    finally:
+        await g.close()
         emu.stop()

@@ -1,15 +1,24 @@
-"""Cell PLC over Modbus TCP (pymodbus 3.8), register map in ``registers``.
+"""Cell PLC over Modbus TCP (pymodbus 3.8), register map version 2 in ``registers``.
 
-Every exchange has a timeout (``timeout`` s). A failed exchange (timeout,
-refused or dropped connection, garbled reply) closes the link and raises
-``DeviceLost("plc", ...)``; the next call reconnects, no sooner than the
-link's exponential backoff allows (until then calls fail fast with
-``DeviceLost``). Modbus exception replies raise ``DeviceFault``. A belt run
-request the PLC does not latch (e-stop, light curtain, dead-man) raises
-``DeviceRefused``.
+The PLC runs a program that sees register values once per scan
+(docs/protocols/plc.md). Every exchange has a timeout (``timeout`` s). A
+failed exchange (timeout, refused or dropped connection, garbled reply)
+closes the link and raises ``DeviceLost("plc", ...)``; the next call
+reconnects, no sooner than the link's exponential backoff allows (until
+then calls fail fast with ``DeviceLost``). Every (re)connection first
+reads the map version (input register 13): another version, or none, is
+``DeviceRefused``. Modbus exception replies raise ``DeviceFault``.
 
-The PLC halts the belt by itself when the heartbeat register stalls
-(dead-man); ``heartbeat()`` writes it and the daemon calls it every cycle.
+Belt commands wait for the PLC's answer: ``belt_run`` increments the
+run-request counter and polls the status until the PLC has evaluated that
+request, ``belt_halt`` until the belt is no longer latched, each within
+``answer_scans`` scans of the PLC plus the exchange timeout
+(``DeviceTimeout`` past that). A request the PLC refuses raises
+``DeviceRefused`` naming the interlock (e-stop, light curtain, dead-man).
+
+The PLC halts the belt by itself when the heartbeat register's value stops
+changing (dead-man); ``heartbeat()`` writes it and the daemon calls it
+every cycle.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from typing import Any
 from pymodbus.client import AsyncModbusTcpClient
 from pymodbus.exceptions import ModbusException
 
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
+from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.health import Health, HealthState
 from drivers.link import Backoff, Link
 from drivers.plc import registers as R
@@ -46,6 +55,11 @@ class PlcStatus:
     heartbeat_echo: int
     belt_speed: float        # m/s
     deadman: float           # s
+    run_request_ack: int     # the last run_request value the PLC evaluated
+    run_result: int          # registers.RUN_RESULTS code
+    halt_cause: int          # registers.HALT_CAUSES code
+    scan_time: float         # s, as the PLC reports it
+    map_version: int
 
 
 def parse_status(words: list[int]) -> PlcStatus:
@@ -64,30 +78,54 @@ def parse_status(words: list[int]) -> PlcStatus:
         heartbeat_echo=words[R.HEARTBEAT_ECHO.address],
         belt_speed=words[R.BELT_SPEED.address] * R.BELT_SPEED.scale,
         deadman=words[R.DEADMAN_MS.address] * R.DEADMAN_MS.scale,
+        run_request_ack=words[R.RUN_REQUEST_ACK.address],
+        run_result=words[R.RUN_RESULT.address],
+        halt_cause=words[R.HALT_CAUSE.address],
+        scan_time=words[R.SCAN_MS.address] * R.SCAN_MS.scale,
+        map_version=words[R.MAP_VERSION_IR.address],
     )
 
 
+def _result_text(code: int) -> str:
+    return R.RUN_RESULTS.get(code, f"unknown run_result code {code}")
+
+
 class ModbusPlc(Plc):
-    """The cell PLC at ``host:port`` (unit id ``unit``)."""
+    """The cell PLC at ``host:port`` (unit id ``unit``).
+
+    ``scan_time`` (s): the PLC's scan cycle as the integrator set it; the
+    wait for an answer uses the larger of it and the scan time the PLC
+    reports, times ``answer_scans``, plus ``timeout``. ``poll`` (s): the
+    status poll period during that wait (default: half a scan).
+    """
 
     def __init__(self, host: str, port: int = 502, unit: int = 1, timeout: float = 0.15,
                  max_belt_speed: float = 1.0, name: str = "plc",
-                 backoff: Backoff | None = None) -> None:
+                 backoff: Backoff | None = None, scan_time: float = 0.02,
+                 answer_scans: int = 3, poll: float | None = None) -> None:
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
+        if not 0 < scan_time <= 1.0:
+            raise ValueError(f"scan_time must be in (0, 1] s, got {scan_time}")
+        if answer_scans < 2:
+            raise ValueError(f"answer_scans must be >= 2 (a write waits up to one scan to be "
+                             f"seen, one more to be answered), got {answer_scans}")
         self.name, self.host, self.port, self.unit = name, host, port, unit
         self.timeout, self.max_belt_speed = timeout, max_belt_speed
+        self.scan_time, self.answer_scans, self.poll = scan_time, answer_scans, poll
         self.link = Link(name, backoff or Backoff(first=0.05, cap=2.0))
         self._client: AsyncModbusTcpClient | None = None
         self._lock = asyncio.Lock()
         self._hb = 0
+        self._plc_scan = 0.0
         self._belt_raw: int | None = None
         self._belt_wraps = 0
         self._closed = False
 
     # -- link ----------------------------------------------------------------
     async def connect(self) -> None:
-        """Connect and read the status once; DeviceLost if the PLC is unreachable."""
+        """Connect, check the map version and read the status once; DeviceLost
+        if the PLC is unreachable, DeviceRefused on another map version."""
         self._closed = False
         await self.status()
 
@@ -108,9 +146,40 @@ class ModbusPlc(Plc):
             msg = f"cannot connect to {self.host}:{self.port}"
             self.link.down(msg, HealthState.OFFLINE)
             raise DeviceLost(self.name, msg)
-        log.info("plc connected to %s:%s", self.host, self.port)
+        try:
+            await self._check_version(client)
+        except DeviceError:
+            client.close()
+            raise
+        log.info("plc connected to %s:%s (map version %d)", self.host, self.port,
+                 R.MAP_VERSION)
         self._client = client
         return client
+
+    async def _check_version(self, client: AsyncModbusTcpClient) -> None:
+        """Read input register 13; refuse any map version but ours."""
+        addr = R.MAP_VERSION_IR.address
+        try:
+            reply = await asyncio.wait_for(
+                client.read_input_registers(addr, count=1, slave=self.unit), self.timeout)
+        except TimeoutError:
+            self.link.down(f"no reply to read map version within {self.timeout:.3f} s")
+            raise DeviceLost(self.name, self.link.detail) from None
+        except (ModbusException, OSError, ValueError, IndexError) as e:
+            self.link.down(f"read map version failed: {e}")
+            raise DeviceLost(self.name, self.link.detail) from e
+        if reply.isError():
+            code = getattr(reply, "exception_code", "?")
+            msg = (f"register map version unreadable (input register {addr}: Modbus exception "
+                   f"code {code}; a version 1 program has no such register); this driver "
+                   f"needs map version {R.MAP_VERSION} (docs/protocols/plc.md)")
+        elif reply.registers[0] != R.MAP_VERSION:
+            msg = (f"register map version {reply.registers[0]} (input register {addr}); this "
+                   f"driver needs map version {R.MAP_VERSION} (docs/protocols/plc.md)")
+        else:
+            return
+        self.link.down(msg)
+        raise DeviceRefused(self.name, msg)
 
     def _drop(self, why: str) -> None:
         if self._client is not None:
@@ -120,10 +189,15 @@ class ModbusPlc(Plc):
         log.warning("plc link down: %s", why)
 
     async def _exchange(self, what: str,
-                        call: Callable[[AsyncModbusTcpClient], Awaitable[Any]]) -> Any:
+                        call: Callable[[AsyncModbusTcpClient], Awaitable[Any]],
+                        guard: Callable[[], None] | None = None) -> Any:
+        """One request/reply; ``guard()`` runs once the link is ours, just
+        before the request is sent, and may refuse it by raising."""
         if self._closed:
             raise DeviceLost(self.name, "closed")
         async with self._lock:
+            if guard is not None:
+                guard()
             client = self._client or await self._open()
             try:
                 reply = await asyncio.wait_for(call(client), self.timeout)
@@ -153,6 +227,7 @@ class ModbusPlc(Plc):
             self._drop(f"bad status reply: {e}")
             raise DeviceLost(self.name, self.link.detail) from e
         self._track_belt(st.belt_position_raw)
+        self._plc_scan = st.scan_time
         return st
 
     def _track_belt(self, raw: int) -> None:
@@ -160,22 +235,65 @@ class ModbusPlc(Plc):
             self._belt_wraps += 1
         self._belt_raw = raw
 
-    async def _write(self, what: str, address: int, values: list[int]) -> None:
+    async def _write(self, what: str, address: int, values: list[int],
+                     guard: Callable[[], None] | None = None) -> None:
         await self._exchange(
-            what, lambda c: c.write_registers(address, values, slave=self.unit))
+            what, lambda c: c.write_registers(address, values, slave=self.unit), guard)
+
+    # -- belt ----------------------------------------------------------------
+    @property
+    def answer_within(self) -> float:
+        """The longest wait (s) for the PLC to answer a belt command."""
+        return self.answer_scans * max(self.scan_time, self._plc_scan) + self.timeout
+
+    def _unless_stopped(self, stops: int, what: str) -> Callable[[], None]:
+        def guard() -> None:
+            if self.stop_count != stops:
+                raise DeviceError(self.name, f"{what} ended by a stop "
+                                             f"({self.latch.reason or 'stop'})")
+        return guard
+
+    async def _answer(self, done: Callable[[PlcStatus], bool], what: str,
+                      guard: Callable[[], None] | None = None) -> PlcStatus:
+        """Poll the status until ``done`` holds, within ``answer_within`` s."""
+        loop = asyncio.get_running_loop()
+        bound = self.answer_within
+        deadline = loop.time() + bound
+        while True:
+            st = await self.status()
+            if done(st):
+                return st
+            if guard is not None:
+                guard()
+            if loop.time() >= deadline:
+                raise DeviceTimeout(
+                    self.name, f"{what}: no answer from the PLC within {bound:.3f} s "
+                               f"({self.answer_scans} scans of "
+                               f"{max(self.scan_time, self._plc_scan):.3f} s + the "
+                               f"{self.timeout:.3f} s exchange timeout)")
+            await asyncio.sleep(self.poll or max(0.002, 0.5 * max(self.scan_time,
+                                                                   self._plc_scan)))
 
     async def _belt_run(self, speed: float) -> None:
+        what = f"belt run at {speed} m/s"
+        guard = self._unless_stopped(self.stop_count, what)
+        st = await self.status()
+        req = (st.run_request_ack + 1) & 0xFFFF     # differs from what the PLC last saw
         self._hb = (self._hb + 1) & 0xFFFF
         sp = round(speed / R.BELT_SPEED_SP.scale)
-        await self._write("belt run", R.COMMAND.address, [R.CMD_BELT_RUN, sp, self._hb])
-        st = await self.status()
-        if not st.belt_running:
-            why = ("e-stop active" if st.estop else "light curtain open" if st.light_curtain
-                   else "dead-man tripped" if st.deadman_tripped else "not latched")
-            raise DeviceRefused(self.name, f"belt run at {speed} m/s refused: {why}")
+        await self._write("belt run", R.COMMAND.address, [R.CMD_RUN, sp, self._hb], guard)
+        await self._write("belt run request", R.RUN_REQUEST.address, [req], guard)
+        st = await self._answer(lambda s: s.run_request_ack == req, what, guard)
+        if st.run_result != R.RESULT_LATCHED:
+            raise DeviceRefused(self.name, f"{what} refused: {_result_text(st.run_result)}")
+        if not st.belt_running:          # latched, then dropped before this read
+            cause = R.HALT_CAUSES.get(st.halt_cause, f"halt cause {st.halt_cause}")
+            raise DeviceRefused(self.name, f"{what} refused: latched, then halted by {cause}")
 
     async def belt_halt(self) -> None:
+        """Clear the run enable bit and wait until the PLC has dropped the latch."""
         await self._write("belt halt", R.COMMAND.address, [0])
+        await self._answer(lambda s: not s.belt_running, "belt halt")
 
     async def belt_position(self) -> float:
         st = await self.status()
@@ -192,6 +310,7 @@ class ModbusPlc(Plc):
         self._hb = (self._hb + 1) & 0xFFFF
         await self._write("heartbeat", R.HEARTBEAT.address, [self._hb])
 
+    # -- gripper on PLC outputs ---------------------------------------------
     async def set_gripper(self, opening: float) -> None:
         """Write the gripper opening command (m) for a gripper on PLC outputs."""
         counts = round(opening / R.GRIPPER_CMD.scale)

@@ -1,11 +1,17 @@
-"""Depth frame recording and replay; the OpenNI2 backend without its library."""
+"""Depth frame recording and replay; the OpenNI2 backend against the emulated
+bindings in each device setting, and without its library."""
 
 from __future__ import annotations
 
 import asyncio
 import itertools
 import json
+import math
 import sys
+import threading
+import time
+import types
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +20,8 @@ from realtime import aio
 from drivers.camera.base import Camera, DepthFrame, Intrinsics
 from drivers.camera.openni2 import OpenNI2Camera
 from drivers.camera.replay import Recorder, ReplayCamera
-from drivers.errors import DeviceError, DeviceLost
+from drivers.emulators import openni2 as oni
+from drivers.errors import DeviceError, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.health import Health, HealthState
 
 pytestmark = pytest.mark.timeout(30)
@@ -130,3 +137,217 @@ async def test_openni2_without_native_library(tmp_path):
     cam = OpenNI2Camera(library_path=str(tmp_path))
     with pytest.raises(DeviceError, match=r"libOpenNI2.so not loadable"):
         await cam.open()
+
+
+# -- the OpenNI2 emulator itself (the device model the driver is tested on) ---------
+
+def test_emulated_ps1080_modes_and_default():
+    ni = oni.OpenNI2Emulator(oni.XTION)
+    ni.initialize()
+    dev = ni.Device.open_any()
+    listed = [oni._key(m) for m in dev.get_sensor_info(ni.SENSOR_DEPTH).videoModes]
+    mm, um = ni.PIXEL_FORMAT_DEPTH_1_MM, ni.PIXEL_FORMAT_DEPTH_100_UM
+    assert set(listed) == {(f, x, y, r) for f in (mm, um)
+                           for (x, y, r) in ((320, 240, 30), (320, 240, 60), (640, 480, 30))}
+    s = dev.create_depth_stream()
+    assert oni._key(s.get_video_mode()) == (mm, 320, 240, 30)      # QVGA by default
+    for bad in ((mm, 640, 480, 60), (ni.PIXEL_FORMAT_RGB888, 640, 480, 30)):
+        with pytest.raises(ni.OpenNIError) as err:
+            s.set_video_mode(oni._mode(bad))
+        assert err.value.code == oni.STATUS_NOT_SUPPORTED
+    assert oni._key(s.get_video_mode()) == (mm, 320, 240, 30)      # unchanged
+    s.set_video_mode(ni.VideoMode(pixelFormat=um, resolutionX=640, resolutionY=480, fps=30))
+    assert oni._key(s.get_video_mode()) == (um, 640, 480, 30)
+    assert 58.0 < math.degrees(s.get_horizontal_fov()) < 58.3
+    assert 45.1 < math.degrees(s.get_vertical_fov()) < 45.4
+    assert dev.get_sensor_info(ni.SENSOR_COLOR) is None
+    ni.unload()
+
+
+def test_emulated_stream_paces_frames_and_read_blocks_until_one_comes():
+    ni = oni.OpenNI2Emulator(oni.XTION, depth=oni.flat(1.5))
+    ni.initialize()
+    s = ni.Device.open_any().create_depth_stream()
+    s.start()
+    t0 = time.monotonic()
+    frames = [s.read_frame() for _ in range(7)]
+    wall = time.monotonic() - t0
+    assert 5 / 30 < wall < 7 / 30 + 0.15            # one frame per 1/30 s
+    stamps = [f.timestamp for f in frames]
+    gaps = [b - a for a, b in itertools.pairwise(stamps)]
+    assert all(25_000 < g < 60_000 for g in gaps)    # device microseconds
+    assert [f.frameIndex for f in frames] == sorted(f.frameIndex for f in frames)
+    f = frames[-1]
+    assert (f.width, f.height) == (320, 240)
+    counts = np.frombuffer(f.get_buffer_as_uint16(), np.uint16)
+    assert counts.size == 320 * 240 and set(counts.tolist()) == {1500}   # mm
+    ni.stall()
+    assert ni.wait_for_any_stream([s], 0.1) is None   # ONI_STATUS_TIME_OUT -> None
+    got = []
+    reader = threading.Thread(target=lambda: got.append(s.read_frame()), daemon=True)
+    reader.start()
+    time.sleep(0.15)
+    assert ni.blocked_reads == 1 and not got          # read_frame has no timeout
+    ni.resume()
+    reader.join(1.0)
+    assert got and ni.blocked_reads == 0
+    ni.unload()
+
+
+def test_emulated_recording_keeps_its_mode_and_is_no_device():
+    ni = oni.OpenNI2Emulator(oni.recording((oni.PIXEL_FORMAT_DEPTH_1_MM, 320, 240, 30)))
+    ni.initialize()
+    with pytest.raises(ni.OpenNIError, match="no devices found"):
+        ni.Device.open_any()
+    s = ni.Device.open_file(b"cell.oni").create_depth_stream()
+    with pytest.raises(ni.OpenNIError) as err:
+        s.set_video_mode(oni._mode((oni.PIXEL_FORMAT_DEPTH_1_MM, 640, 480, 30)))
+    assert err.value.code == oni.STATUS_ERROR
+    assert oni._key(s.get_video_mode())[1:] == (320, 240, 30)
+    ni.unload()
+
+
+# -- the OpenNI2 driver against it --------------------------------------------------
+
+def camera(profile=oni.XTION, depth=None, **kw):
+    ni = oni.OpenNI2Emulator(profile, depth=depth or oni.flat(1.0))
+    return ni, OpenNI2Camera(bindings=ni, **kw)
+
+
+@aio
+async def test_openni2_sets_vga_in_mm_and_takes_intrinsics_from_the_frame():
+    ni, cam = camera()
+    await cam.open()
+    assert ni.mode_requests[-1] == (oni.PIXEL_FORMAT_DEPTH_1_MM, 640, 480, 30)
+    assert cam.mode == (640, 480, 30, "DEPTH_1_MM") and cam.health().ok
+    f = await cam.capture(timeout=1.0)
+    assert f.depth.shape == (480, 640) and f.depth.dtype == np.float32
+    assert np.all(f.depth == np.float32(1.0))
+    hfov, vfov = oni.XTION.hfov, oni.XTION.vfov
+    assert f.intrinsics == Intrinsics(640, 480, 320 / math.tan(hfov / 2),
+                                      240 / math.tan(vfov / 2), 320.0, 240.0)
+    assert f.meta["pixel_format"] == "DEPTH_1_MM" and f.meta["frame_index"] >= 1
+    g = await cam.capture(timeout=1.0)
+    assert g.seq == f.seq + 1 and g.t > f.t
+    assert g.meta["device_timestamp_us"] > f.meta["device_timestamp_us"]
+    await cam.close()
+    assert not ni.initialized                    # unloaded
+
+
+@pytest.mark.parametrize("profile", [oni.XTION, oni.XTION_100UM_ONLY], ids=["mm", "100um"])
+@aio
+async def test_openni2_a_1m_surface_reads_1m_in_both_formats(profile):
+    ni, cam = camera(profile, depth=oni.flat(1.0))
+    await cam.open()
+    f = await cam.capture(timeout=1.0)
+    assert float(np.abs(f.depth - 1.0).max()) <= 1e-6              # not 10 m
+    want = "DEPTH_1_MM" if profile is oni.XTION else "DEPTH_100_UM"
+    assert f.meta["pixel_format"] == want and cam.mode[3] == want
+    ni.depth = oni.flat(1.2346)                  # and the format's own resolution
+    for _ in range(3):
+        f = await cam.capture(timeout=1.0)
+    step = 1e-3 if profile is oni.XTION else 1e-4
+    assert abs(float(f.depth[0, 0]) - 1.2346) <= step / 2 + 1e-6
+    await cam.close()
+
+
+@aio
+async def test_openni2_refuses_a_device_without_vga_and_runs_qvga_when_asked():
+    ni, cam = camera(oni.XTION_NO_VGA)
+    with pytest.raises(DeviceRefused, match=r"^camera: depth mode 640x480@30 DEPTH_1_MM or "
+                                            r"DEPTH_100_UM not offered by the device; it "
+                                            r"offers: 320x240@30 DEPTH_1_MM, "):
+        await cam.open()
+    assert cam.health().state is HealthState.FAULT and not ni.initialized
+    ni, cam = camera(replace(oni.XTION_NO_VGA, hfov=1.2, vfov=0.9), width=320, height=240)
+    await cam.open()
+    f = await cam.capture(timeout=1.0)
+    assert f.depth.shape == (240, 320)
+    assert f.intrinsics.fx == pytest.approx(160 / math.tan(0.6))     # the stream's FOVs
+    assert f.intrinsics.fy == pytest.approx(120 / math.tan(0.45))
+    await cam.close()
+
+
+@aio
+async def test_openni2_checks_the_mode_it_got():
+    mm, um = oni.PIXEL_FORMAT_DEPTH_1_MM, oni.PIXEL_FORMAT_DEPTH_100_UM
+    # the sensor's depth stream is already started by another user: the set is
+    # refused (OUT_OF_FLOW) and the stream stays in QVGA
+    ni, cam = camera()
+    ni.initialize()
+    other = ni.Device.open_any().create_depth_stream()
+    other.start()
+    with pytest.raises(DeviceRefused, match=r"^camera: depth mode is 320x240@30 DEPTH_1_MM, "
+                                            r"wanted 640x480@30 DEPTH_1_MM or DEPTH_100_UM "
+                                            r"\(set_video_mode: OpenNIError\(5"):
+        await cam.open()
+    other.stop()
+    # a recording refuses every set (ONI_STATUS_ERROR) but plays what it lists
+    ni, cam = camera(oni.recording((mm, 320, 240, 30)), uri="cell.oni")
+    with pytest.raises(DeviceRefused, match=r"^camera: depth mode 640x480@30 .* not offered "
+                                            r"by the device; it offers: 320x240@30 DEPTH_1_MM$"):
+        await cam.open()
+    ni, cam = camera(oni.recording((um, 640, 480, 30)), uri="cell.oni")
+    await cam.open()
+    f = await cam.capture(timeout=1.0)
+    assert cam.mode == (640, 480, 30, "DEPTH_100_UM")
+    assert float(np.abs(f.depth - 1.0).max()) <= 1e-6
+    await cam.close()
+
+
+@aio
+async def test_openni2_stalled_stream_times_out_then_recovers_without_a_queued_read():
+    ni, cam = camera()
+    await cam.open()
+    await cam.capture(timeout=1.0)
+    ni.stall()
+    loop = asyncio.get_running_loop()
+    for n in (1, 2):
+        t0 = loop.time()
+        with pytest.raises(DeviceTimeout, match=rf"^camera: no depth frame within 0.2 s "
+                                                rf"\({n} in a row\)"):
+            await cam.capture(timeout=0.2)
+        assert 0.19 <= loop.time() - t0 < 0.2 + 0.5
+        assert cam.health().state is HealthState.DEGRADED
+        assert ni.blocked_reads == 0              # nothing left waiting in read_frame
+    reads = ni.reads
+    ni.resume()
+    t0 = loop.time()
+    f = await cam.capture(timeout=1.0)            # the next frame, not a queued one
+    assert loop.time() - t0 < 0.5 and ni.reads == reads + 1
+    assert f.depth.shape == (480, 640) and cam.health().ok
+    await cam.close()
+
+
+@aio
+async def test_openni2_stream_that_stalls_by_itself():
+    ni, cam = camera(oni.stalling(oni.XTION, after=2))
+    await cam.open()
+    for _ in range(2):
+        await cam.capture(timeout=1.0)
+    with pytest.raises(DeviceTimeout, match=r"no depth frame within 0.3 s"):
+        await cam.capture(timeout=0.3)
+    assert ni.blocked_reads == 0 and cam.health().state is HealthState.DEGRADED
+    await cam.close()
+
+
+@aio
+async def test_openni2_missing_device_library_or_bindings(monkeypatch):
+    ni = oni.OpenNI2Emulator(present=False)
+    cam = OpenNI2Camera(bindings=ni)
+    with pytest.raises(DeviceLost, match=r"^camera: no OpenNI2 depth device \(any\): .*no "
+                                         r"devices found"):
+        await cam.open()
+    assert cam.health().state is HealthState.FAULT
+    cam = OpenNI2Camera(bindings=oni.OpenNI2Emulator(library_ok=False), library_path="/opt/x")
+    with pytest.raises(DeviceError, match=r"^camera: libOpenNI2.so not loadable from /opt/x"):
+        await cam.open()
+    with pytest.raises(DeviceError, match=r"bindings 'no_such_bindings' not importable"):
+        await OpenNI2Camera(bindings="no_such_bindings").open()
+    module = types.ModuleType("cell_openni")
+    module.xtion = oni.OpenNI2Emulator()
+    monkeypatch.setitem(sys.modules, "cell_openni", module)
+    cam = OpenNI2Camera(bindings="cell_openni:xtion")      # as a config names it
+    await cam.open()
+    assert (await cam.capture(timeout=1.0)).depth.shape == (480, 640)
+    await cam.close()

@@ -351,3 +351,42 @@ async def test_openni2_missing_device_library_or_bindings(monkeypatch):
     await cam.open()
     assert (await cam.capture(timeout=1.0)).depth.shape == (480, 640)
     await cam.close()
+
+
+class _HungBindings(oni.OpenNI2Emulator):
+    """Bindings whose wait ignores its timeout until ``unhang`` is set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.hung, self.unhang = False, threading.Event()
+
+    def wait_for_any_stream(self, streams, timeout=None):
+        if self.hung:
+            self.unhang.wait(5.0)
+        return super().wait_for_any_stream(streams, timeout)
+
+
+@aio
+async def test_openni2_hung_bindings_never_queue_the_next_capture():
+    ni = _HungBindings()
+    cam = OpenNI2Camera(bindings=ni)
+    await cam.open()
+    ni.hung = True
+    with pytest.raises(DeviceTimeout, match=r"^camera: depth read blocked past 1.1 s"):
+        await cam.capture(timeout=0.1)
+    assert cam.health().state is HealthState.FAULT
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    with pytest.raises(DeviceTimeout, match=r"previous depth read is still blocked"):
+        await cam.capture(timeout=0.1)
+    assert loop.time() - t0 < 0.05                # refused at once, not queued
+    ni.hung = False
+    ni.unhang.set()
+    for _ in range(50):                           # the blocked read ends by itself
+        try:
+            f = await cam.capture(timeout=0.5)
+            break
+        except DeviceTimeout:
+            await asyncio.sleep(0.02)
+    assert f.depth.shape == (480, 640) and cam.health().ok
+    await cam.close()

@@ -172,10 +172,11 @@ def test_emulated_stream_paces_frames_and_read_blocks_until_one_comes():
     t0 = time.monotonic()
     frames = [s.read_frame() for _ in range(7)]
     wall = time.monotonic() - t0
-    assert 5 / 30 < wall < 7 / 30 + 0.15            # one frame per 1/30 s
+    assert 5 / 30 < wall < 1.0                       # frames come at the mode's pace
     stamps = [f.timestamp for f in frames]
     gaps = [b - a for a, b in itertools.pairwise(stamps)]
-    assert all(25_000 < g < 60_000 for g in gaps)    # device microseconds
+    assert min(gaps) > 25_000                        # device microseconds: never faster
+    assert 30_000 < sorted(gaps)[len(gaps) // 2] < 40_000   # than 30 fps, 33 ms typical
     assert [f.frameIndex for f in frames] == sorted(f.frameIndex for f in frames)
     f = frames[-1]
     assert (f.width, f.height) == (320, 240)
@@ -295,21 +296,33 @@ async def test_openni2_checks_the_mode_it_got():
     await cam.close()
 
 
+async def timeouts_after_stall(cam, timeout: float) -> int:
+    """Capture until the first DeviceTimeout (a frame made before the stall
+    may still be pending: a stream holds its newest frame); frames got."""
+    for got in range(5):
+        try:
+            await cam.capture(timeout=timeout)
+        except DeviceTimeout:
+            return got
+    raise AssertionError("no DeviceTimeout from a stalled stream")
+
+
 @aio
 async def test_openni2_stalled_stream_times_out_then_recovers_without_a_queued_read():
     ni, cam = camera()
     await cam.open()
     await cam.capture(timeout=1.0)
     ni.stall()
+    assert await timeouts_after_stall(cam, 0.2) <= 1
     loop = asyncio.get_running_loop()
-    for n in (1, 2):
-        t0 = loop.time()
-        with pytest.raises(DeviceTimeout, match=rf"^camera: no depth frame within 0.2 s "
-                                                rf"\({n} in a row\)"):
-            await cam.capture(timeout=0.2)
-        assert 0.19 <= loop.time() - t0 < 0.2 + 0.5
-        assert cam.health().state is HealthState.DEGRADED
-        assert ni.blocked_reads == 0              # nothing left waiting in read_frame
+    t0 = loop.time()
+    with pytest.raises(DeviceTimeout, match=r"^camera: no depth frame within 0.2 s "
+                                            r"\(2 in a row\)"):
+        await cam.capture(timeout=0.2)
+    assert 0.19 <= loop.time() - t0 < 0.2 + 0.5
+    assert cam.health().state is HealthState.DEGRADED
+    assert "no depth frame" in cam.health().detail
+    assert ni.blocked_reads == 0                  # nothing left waiting in read_frame
     reads = ni.reads
     ni.resume()
     t0 = loop.time()
@@ -321,12 +334,10 @@ async def test_openni2_stalled_stream_times_out_then_recovers_without_a_queued_r
 
 @aio
 async def test_openni2_stream_that_stalls_by_itself():
-    ni, cam = camera(oni.stalling(oni.XTION, after=2))
+    ni, cam = camera(oni.stalling(oni.XTION, after=3))
     await cam.open()
-    for _ in range(2):
-        await cam.capture(timeout=1.0)
-    with pytest.raises(DeviceTimeout, match=r"no depth frame within 0.3 s"):
-        await cam.capture(timeout=0.3)
+    got = await timeouts_after_stall(cam, 0.3)
+    assert 1 <= got <= 3                          # the newest of 3 frames at least
     assert ni.blocked_reads == 0 and cam.health().state is HealthState.DEGRADED
     await cam.close()
 

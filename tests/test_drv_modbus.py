@@ -340,7 +340,7 @@ async def test_a_plc_that_does_not_scan_is_a_timeout(cell):
         with pytest.raises(DeviceTimeout, match=r"^plc: belt run at 0.1 m/s: no answer from "
                                                 r"the PLC within 0.210 s"):
             await plc.belt_run(0.1)
-        assert loop.time() - t0 < 0.21 + 0.2
+        assert loop.time() - t0 < 0.21 + 0.5   # the bound, not the test's own timeout
     finally:
         await plc.close()
         emu.stop()

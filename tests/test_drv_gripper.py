@@ -91,7 +91,7 @@ async def test_canopen401_silent_node_is_lost(io_node):
     await g.close()
 
 
-@pytest.mark.parametrize("scan_time", [0.01, 0.05], ids=["scan10ms", "scan50ms"])
+@pytest.mark.parametrize("scan_time", [0.01, 0.05, 0.1], ids=["scan10ms", "scan50ms", "scan100ms"])
 @aio
 async def test_plc_gripper_follows_and_is_blocked(cell, scan_time):
     emu = ModbusPlcEmulator(cell, scan_time=scan_time)

@@ -3,8 +3,11 @@
 Uses the PLC driver's registers (``gripper_cmd`` / ``gripper_sensor``, see
 docs/protocols/plc.md): ``set_opening`` writes the command, then polls the
 sensor every ``poll`` s until it settles (reached, or blocked by an object:
-``drivers.gripper.settle``). PLC link errors come through as the PLC's
-typed errors, renamed to this gripper.
+``drivers.gripper.settle``). The PLC drives its output at its next scan and
+publishes the sensor at the scan after, so readings count towards "stopped
+on an object" only from two PLC scans after the write (before that the
+fingers have not been told to move). PLC link errors come through as the
+PLC's typed errors, renamed to this gripper.
 """
 
 from __future__ import annotations
@@ -44,11 +47,14 @@ class PlcGripper(Gripper):
     async def _set_opening(self, opening: float, timeout: float) -> float:
         loop = asyncio.get_running_loop()
         await self._guard(self.plc.set_gripper(opening))
-        s = Settle(opening, loop.time())
+        moving = loop.time() + 2 * self.plc.scan     # the PLC has applied the command
+        s = Settle(opening, moving)
         deadline = loop.time() + timeout
         while True:
             sensed = await self.opening()
-            s.add(loop.time(), sensed)
+            now = loop.time()
+            if now >= moving or abs(sensed - opening) <= s.tol:
+                s.add(now, sensed)
             if s.done:
                 return sensed
             if loop.time() > deadline:

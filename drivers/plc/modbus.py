@@ -242,9 +242,14 @@ class ModbusPlc(Plc):
 
     # -- belt ----------------------------------------------------------------
     @property
+    def scan(self) -> float:
+        """The PLC's scan cycle (s): the larger of ``scan_time`` and what it reports."""
+        return max(self.scan_time, self._plc_scan)
+
+    @property
     def answer_within(self) -> float:
         """The longest wait (s) for the PLC to answer a belt command."""
-        return self.answer_scans * max(self.scan_time, self._plc_scan) + self.timeout
+        return self.answer_scans * self.scan + self.timeout
 
     def _unless_stopped(self, stops: int, what: str) -> Callable[[], None]:
         def guard() -> None:
@@ -268,11 +273,9 @@ class ModbusPlc(Plc):
             if loop.time() >= deadline:
                 raise DeviceTimeout(
                     self.name, f"{what}: no answer from the PLC within {bound:.3f} s "
-                               f"({self.answer_scans} scans of "
-                               f"{max(self.scan_time, self._plc_scan):.3f} s + the "
+                               f"({self.answer_scans} scans of {self.scan:.3f} s + the "
                                f"{self.timeout:.3f} s exchange timeout)")
-            await asyncio.sleep(self.poll or max(0.002, 0.5 * max(self.scan_time,
-                                                                   self._plc_scan)))
+            await asyncio.sleep(self.poll or max(0.002, 0.5 * self.scan))
 
     async def _belt_run(self, speed: float) -> None:
         what = f"belt run at {speed} m/s"

@@ -183,6 +183,9 @@ def test_emulated_stream_paces_frames_and_read_blocks_until_one_comes():
     counts = np.frombuffer(f.get_buffer_as_uint16(), np.uint16)
     assert counts.size == 320 * 240 and set(counts.tolist()) == {1500}   # mm
     ni.stall()
+    time.sleep(0.05)
+    if ni.wait_for_any_stream([s], 0) is s:           # made before the stall: take it
+        s.read_frame()
     assert ni.wait_for_any_stream([s], 0.1) is None   # ONI_STATUS_TIME_OUT -> None
     got = []
     reader = threading.Thread(target=lambda: got.append(s.read_frame()), daemon=True)

@@ -62,6 +62,29 @@ class AxisProfile:
         return self.start + sgn * s, sgn * v
 
 
+@dataclass
+class DecelProfile:
+    """Slowing from speed ``v0`` (signed) at ``start`` to rest at deceleration ``a`` > 0."""
+
+    start: float
+    v0: float
+    a: float
+    duration: float = 0.0
+    end: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.duration = abs(self.v0) / self.a if self.a > 0 else 0.0
+        self.end = self.start + 0.5 * self.v0 * self.duration
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, velocity) at time ``t`` after the start."""
+        if t >= self.duration:
+            return self.end, 0.0
+        t = max(0.0, t)
+        sgn = 1.0 if self.v0 >= 0 else -1.0
+        return self.start + self.v0 * t - 0.5 * sgn * self.a * t * t, self.v0 - sgn * self.a * t
+
+
 def _min_time(d: float, v: float, a: float) -> float:
     if d <= v * v / a:  # triangular profile
         return 2.0 * math.sqrt(d / a)
@@ -83,7 +106,7 @@ class GantryModel:
         }
     )
     position: dict[str, float] = field(default_factory=lambda: dict.fromkeys(AXES, 0.0))
-    _profiles: dict[str, AxisProfile] = field(default_factory=dict)
+    _profiles: dict[str, AxisProfile | DecelProfile] = field(default_factory=dict)
     _t: float = 0.0
 
     def command(self, target: dict[str, float], speed: float = 1.0) -> float:
@@ -99,6 +122,36 @@ class GantryModel:
             p.plan(total)
         self._profiles, self._t = profiles, 0.0
         return total
+
+    def move_axes(self, target: dict[str, float], v: dict[str, float],
+                  a: dict[str, float]) -> float:
+        """Start rest-to-rest moves of the axes in ``target``, each at its own
+        speed ``v[ax]`` and acceleration ``a[ax]`` (not synchronised: each axis
+        takes its own minimal time). Axes given limits proportional to their
+        distances finish together, on a straight line. Returns the longest
+        duration (s). The model's own ``limits`` are not applied: the caller
+        is the device that sets them."""
+        profiles: dict[str, AxisProfile | DecelProfile] = {}
+        for ax, end in target.items():
+            if not (v[ax] > 0.0 and a[ax] > 0.0):
+                raise ValueError(f"axis {ax}: speed {v[ax]} and acceleration {a[ax]} must be > 0")
+            profiles[ax] = AxisProfile(self.position[ax], float(end), float(v[ax]), float(a[ax]))
+        self._profiles, self._t = profiles, 0.0
+        return max((p.duration for p in profiles.values()), default=0.0)
+
+    def decelerate(self, a: dict[str, float]) -> float:
+        """Slow every moving axis to rest from its present speed at ``a[ax]``
+        (axes not in ``a``: at their own limit). Decelerations proportional to
+        the axes' speeds keep a straight line straight. Returns the time to
+        rest (s)."""
+        vel = self.velocity()
+        profiles: dict[str, AxisProfile | DecelProfile] = {}
+        for ax, v in vel.items():
+            if v != 0.0:
+                acc = a.get(ax, self.limits[ax][1])
+                profiles[ax] = DecelProfile(self.position[ax], v, acc if acc > 0 else 1e-9)
+        self._profiles, self._t = profiles, 0.0
+        return max((p.duration for p in profiles.values()), default=0.0)
 
     def halt(self) -> None:
         """Stop where the axes are now (an ideal quick stop)."""

@@ -5,6 +5,7 @@ direction masks with a reversed axis, status reports in MPos and in WPos."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import time
 
@@ -13,8 +14,14 @@ from realtime import aio, running
 
 from drivers.emulators.grbl import GrblEmulator
 from drivers.emulators.standin import KinematicCell
-from drivers.errors import DeviceError, DeviceFault, DeviceLatched, DeviceLost, DeviceRefused
-from drivers.errors import DeviceTimeout
+from drivers.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceLatched,
+    DeviceLost,
+    DeviceRefused,
+    DeviceTimeout,
+)
 from drivers.gantry.base import Pose
 from drivers.gantry.grbl import GrblGantry
 from drivers.gantry.grbl_wire import parse_status
@@ -106,7 +113,7 @@ async def test_machine_space_is_negative_and_the_transform_maps_it(cell, setup):
     assert all(v <= 0.0 for v in mpos), mpos             # machine zero at the homed corner
     assert max(mpos) == pytest.approx(-2.0, abs=1e-6)     # pulled off the switch by $27
     here = await g.pose()
-    assert here.as_tuple() == pytest.approx(world_pose(cell)[:3] + (yaw_of(setup, here.yaw),),
+    assert here.as_tuple() == pytest.approx((*world_pose(cell)[:3], yaw_of(setup, here.yaw)),
                                             abs=1e-5)
     for target in (Pose(0.5, 0.4, 0.2, yaw_of(setup, 1.0)),
                    Pose(1.1, 1.2, 0.3, yaw_of(setup, -0.5))):
@@ -116,7 +123,7 @@ async def test_machine_space_is_negative_and_the_transform_maps_it(cell, setup):
         assert w[:3] == pytest.approx(target.as_tuple()[:3], abs=1e-4)
         if setup.startswith("grblhal"):
             assert w[3] == pytest.approx(target.yaw, abs=1e-4)     # degrees on the wire
-    x, y, z = (float(v) for v in emu.machine_position()[:3])
+    x, y, _z = (float(v) for v in emu.machine_position()[:3])
     assert x == pytest.approx((1.1 - 1.7) * 1000.0, abs=0.01)      # gantry = 1.7 + machine
     flipped = bool(SETUPS[setup]["drv"])
     assert y == pytest.approx(((-0.1 - 1.2) if flipped else (1.2 - 1.5)) * 1000.0, abs=0.01)
@@ -306,7 +313,7 @@ async def test_poll_rate_at_the_controller_is_at_most_5_hz(cell):
     polls = [t for t, b in emu.realtime if b == 0x3F and t >= t0]
     rate = (len(polls) - 1) / (polls[-1] - polls[0])
     assert 4.0 < rate <= 5.0, rate
-    gaps = [b - a for a, b in zip(polls, polls[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(polls)]
     assert min(gaps) >= 0.195
     await g.close()
     emu.stop()
@@ -370,7 +377,7 @@ async def test_a_stop_latches_until_release(cell):
     g.release()
     got = await g.move_to(Pose(0.2, 0.2, 0.2), timeout=5)
     assert got.x == pytest.approx(0.2, abs=1e-4)
-    assert [r.line for r in emu.motion_lines if r.t > t_stop][0].startswith("G53G1X")
+    assert next(r.line for r in emu.motion_lines if r.t > t_stop).startswith("G53G1X")
     await g.close()
     emu.stop()
 

@@ -168,7 +168,13 @@ def start_emulators(cfg: Config, world, options: dict[str, dict]) -> list:
     if want["gantry"] and cfg.gantry.backend == "serial":
         from drivers.emulators.grbl import GrblEmulator
 
-        emu = GrblEmulator(world, home_positions=home)
+        # [gantry.options.emulator]: the emulated controller (firmware, $ settings,
+        # switch positions, boot); the driver never sees these options
+        spec = dict(options["gantry"].pop("emulator", None) or {})
+        try:
+            emu = GrblEmulator(world, limits=limits_of(cfg), **spec)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"gantry.options.emulator: {err}") from None
         options["gantry"]["port"] = emu.start()
         started.append(emu)
     if want["gripper"] and cfg.gripper.backend == "canopen":

@@ -338,10 +338,16 @@ class GrblGantry(Gantry):
 
     async def _poll(self) -> None:
         """``?`` every ``poll`` s (every STOP_POLL s while a stop waits for the
-        hold); the silence watch runs every STOP_POLL s."""
-        last = 0.0
+        hold); the silence watch runs every STOP_POLL s and does not count a
+        stall of this event loop as the controller's silence."""
+        last = woke = time.monotonic() - self.poll
         while True:
             now = time.monotonic()
+            if now - woke > 4 * STOP_POLL:
+                # the host's own event loop stalled (not the controller): reports
+                # may wait in the loop's queue; restart the silence clock
+                self._quiet_from = now
+            woke = now
             period = STOP_POLL if now < self._fast_until else self.poll
             if now - last >= period:
                 with contextlib.suppress(DeviceError):

@@ -301,3 +301,25 @@ def test_motion_lines_are_marked():
                          ("G21", False), ("G90", False), ("$X", False), ("G38.2Z-1", False),
                          ("G2X1Y1I1", True), ("G03X0", True), ("(G1)G4P1", False)):
         assert is_motion(line) is motion, line
+
+
+def test_gantry_model_lines_and_decelerations_stay_straight():
+    from drivers.sim.kinematics import GantryModel
+
+    g = GantryModel()
+    g.position.update(x=0.0, y=0.0)
+    u = (2 / 5 ** 0.5, 1 / 5 ** 0.5)                   # the line to (1.0, 0.5)
+    t = g.move_axes({"x": 1.0, "y": 0.5}, {"x": 1.0 * u[0], "y": 1.0 * u[1]},
+                    {"x": 4.0 * u[0], "y": 4.0 * u[1]})
+    assert t == pytest.approx(5 ** 0.5 / 2 / 1.0 + 1.0 / 4.0)   # L / v + v / a
+    for _ in range(40):
+        g.step(0.01)
+        assert g.position["x"] == pytest.approx(2 * g.position["y"])
+    v = g.velocity()["x"] / u[0]
+    stop = g.decelerate({"x": 4.0 * u[0], "y": 4.0 * u[1]})
+    assert stop == pytest.approx(v / 4.0)
+    x0 = g.position["x"]
+    while g.moving:
+        g.step(0.005)
+        assert g.position["x"] == pytest.approx(2 * g.position["y"])
+    assert g.position["x"] - x0 == pytest.approx(v * v / 8.0 * u[0], rel=1e-6)

@@ -44,6 +44,7 @@ def test_picks_over_grbl_and_modbus(tmp_path):
          # silence limits for a loaded 2-core CI box; detection speed itself is
          # tested against the emulator in tests/test_drv_grbl.py
          "--set", "gantry.options.lost_after=2.0", "--set", "gantry.options.reply_timeout=2.0",
+         "--set", "gantry.options.stop_margin=1.0",
          "--set", "plc.options.timeout=1.0", "--set", "gripper.options.timeout=1.0",
          "--picks", "3"],
         capture_output=True, text=True, timeout=280, cwd=ROOT)

@@ -621,8 +621,9 @@ class GrblGantry(Gantry):
         return self._pose_of(target)
 
     async def _halt(self) -> None:
-        """Feed hold; once ``Hold:0`` (or after the deceleration bound) a soft
-        reset flushes the planner. During homing: the reset at once (ALARM:6)."""
+        """Feed hold; once ``Hold:0`` (or after the deceleration bound; twice
+        the bound while reports still say ``Hold:1``) a soft reset flushes the
+        planner. During homing: the reset at once (ALARM:6)."""
         self._wake()
         if self._ser is None:
             return
@@ -632,12 +633,21 @@ class GrblGantry(Gantry):
                 t0 = time.monotonic()
                 bound = self._decel_bound()
                 self._fast_until = t0 + bound
+                def held() -> bool:
+                    st = self._status
+                    return self._status_at > t0 and st is not None and (
+                        st.state in ("Idle", "Alarm") or (st.state == "Hold" and st.sub == 0))
                 with contextlib.suppress(DeviceError):
-                    await self._changes.until(
-                        lambda: self._status_at > t0 and self._status is not None and (
-                            self._status.state in ("Idle", "Alarm") or
-                            (self._status.state == "Hold" and self._status.sub == 0)),
-                        bound, device=self.name, what="feed hold")
+                    await self._changes.until(held, bound, device=self.name, what="feed hold")
+                st = self._status
+                if not held() and self._status_at > t0 and st is not None and \
+                        st.state == "Hold":
+                    # still decelerating (Hold:1) when the bound ran out: this host
+                    # was late, not the controller; allow the bound once more
+                    self._fast_until = time.monotonic() + bound
+                    with contextlib.suppress(DeviceError):
+                        await self._changes.until(held, bound, device=self.name,
+                                                  what="feed hold")
                 self._fast_until = 0.0
             t1 = time.monotonic()
             self._soft_reset()

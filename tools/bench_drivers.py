@@ -2,8 +2,9 @@
 
 For each run: connect, let the link settle, silence the device, time until
 the driver declares the fault (CANopen: heartbeat consumer; GRBL: status
-poll; Modbus: the exchange timeout of a status read). Prints a table and
-one JSON line of medians and maxima (ms). The target is < 200 ms.
+poll at GRBL's recommended <= 5 Hz, so its limit is 0.5 s; Modbus: the
+exchange timeout of a status read). Prints a table and one JSON line of
+medians and maxima (ms). The target is < 200 ms (GRBL: < 600 ms).
 
     python tools/bench_drivers.py --runs 5
 """
@@ -50,9 +51,9 @@ async def canopen(world, i: int) -> float:
 
 
 async def grbl(world, i: int) -> float:
-    emu = GrblEmulator(world)
+    emu = GrblEmulator(world, boot_delay=0.2)            # stock 1.1h: 3 axes
     emu.start()
-    g = GrblGantry(emu.port)
+    g = GrblGantry(emu.port, axes="xyz")
     try:
         await g.connect()
         await asyncio.sleep(0.2)

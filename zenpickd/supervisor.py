@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import DeviceError
+from drivers.errors import DeviceError, DeviceRefused
 from drivers.gripper.geometry import FingerGeometry
 from drivers.health import Health, HealthState
 from zenpickd import jobs, safety
@@ -227,8 +227,8 @@ class Supervisor:
                 await dev.connect() if hasattr(dev, "connect") else await dev.open()
                 return
             except DeviceError as err:
-                if i == tries - 1:
-                    raise
+                if i == tries - 1 or isinstance(err, DeviceRefused):
+                    raise                   # a refusal (wrong device, map) will not pass
                 log.warning("connect_retry", device=name, error=str(err), delay_s=delay)
                 await asyncio.sleep(delay)
                 delay = min(delay * 2, 5.0)
@@ -302,9 +302,15 @@ class Supervisor:
         if self.state.machine is not Machine.STOPPING:
             self.state.apply("shutdown")
         await self._cancel_job()
-        for t in self._tasks:
-            t.cancel()
-        pending = (await asyncio.wait(self._tasks, timeout=10.0))[1] if self._tasks else ()
+        # cancel again until they end: Python 3.11's wait_for can swallow a cancel
+        # that arrives as the awaited call completes (a monitor would keep polling)
+        pending = set(self._tasks)
+        for _ in range(20):
+            if not pending:
+                break
+            for t in pending:
+                t.cancel()
+            pending = (await asyncio.wait(pending, timeout=0.5))[1]
         if pending:
             log.error("tasks_not_stopping", tasks=sorted(t.get_name() for t in pending))
         if self.devices is not None:

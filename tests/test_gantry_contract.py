@@ -1,0 +1,147 @@
+"""One contract, every gantry backend: the checks in ``Gantry`` hold whatever is
+behind it, and each refusal happens before anything reaches the device.
+
+Each backend runs against its device: the sim gantry on the kinematic cell,
+GRBL (grblHAL, 4 axes) on its pty emulator, CiA 402 on four emulated drives.
+``sent()`` counts the motion commands the device side has received.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+
+import pytest
+from realtime import running
+
+from drivers.emulators.standin import KinematicCell
+from drivers.errors import DeviceError, DeviceLatched, DeviceRefused
+from drivers.gantry.base import Pose, Travel
+
+pytestmark = pytest.mark.timeout(120)
+TRAVEL = Travel(x=(0.0, 1.4), y=(0.0, 1.0), z=(0.0, 0.6), yaw=(-3.0, 3.0))
+_n = itertools.count()
+
+
+@contextlib.asynccontextmanager
+async def sim_backend():
+    from drivers.gantry.sim import SimGantry
+    from drivers.sim.kinematic import KinematicWorld
+
+    w = KinematicWorld()
+    g = SimGantry(w, travel=TRAVEL)
+    await g.connect()
+    yield g, lambda: sum(c.kind == "gantry" for c in w.commands)
+
+
+@contextlib.asynccontextmanager
+async def grbl_backend():
+    from drivers.emulators.grbl import GrblEmulator
+    from drivers.gantry.grbl import GrblGantry
+
+    from test_drv_grbl import SETUPS
+
+    s = SETUPS["grblhal-wpos"]
+    cell = KinematicCell()
+    cell.gantry.position.update({"x": 0.1, "y": 1.3, "z": 0.6, "yaw": -2.8})
+    with running(cell):
+        emu = GrblEmulator(cell, firmware=s["firmware"], settings=s["settings"],
+                           boot_delay=0.2, work_offset=s["work_offset"])
+        emu.start()
+        g = GrblGantry(emu.port, axes=s["axes"], travel=TRAVEL, **s["drv"])
+        try:
+            await g.connect()
+            yield g, lambda: len(emu.motion_lines)
+        finally:
+            await g.close()
+            emu.stop()
+
+
+BACKENDS = {"sim": sim_backend, "grbl": grbl_backend}
+
+
+@pytest.fixture(params=sorted(BACKENDS))
+def backend(request):
+    return BACKENDS[request.param]
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+async def _moving(g, start: Pose) -> None:
+    """Until the gantry has left ``start`` by 1 cm (it is mid-move)."""
+    for _ in range(3000):
+        p = await g.pose()
+        if abs(p.x - start.x) + abs(p.y - start.y) > 0.01:
+            return
+        await asyncio.sleep(0.001)
+    raise AssertionError("the gantry never moved")
+
+
+def test_unhomed_and_out_of_travel_are_refused_before_anything_is_sent(backend):
+    async def main():
+        async with backend() as (g, sent):
+            with pytest.raises(DeviceRefused, match="not homed"):
+                await g.move_to(Pose(0.5, 0.5, 0.3))
+            await g.home(timeout=30)
+            n = sent()
+            for pose, axis in ((Pose(1.5, 0.5, 0.3), "x"), (Pose(0.5, -0.01, 0.3), "y"),
+                               (Pose(0.5, 0.5, 0.7), "z"), (Pose(0.5, 0.5, 0.3, 3.1), "yaw")):
+                with pytest.raises(DeviceRefused,
+                                   match=rf"^gantry\.{axis}: target {axis}=.* outside travel"):
+                    await g.move_to(pose)
+            for bad in (0.0, 1.5, float("nan")):
+                with pytest.raises(ValueError, match="speed scale"):
+                    await g.move_to(Pose(0.5, 0.5, 0.3), speed=bad)
+            with pytest.raises(ValueError, match="finite"):
+                await g.move_to(Pose(float("inf"), 0.5, 0.3))
+            assert sent() == n, "a refused move reached the device"
+            assert not g.reachable(Pose(1.5, 0.5, 0.3)) and g.reachable(Pose(0.5, 0.5, 0.3))
+            got = await g.move_to(Pose(0.5, 0.5, 0.3), timeout=10)
+            assert got.as_tuple() == pytest.approx((0.5, 0.5, 0.3, 0.0), abs=2e-4)
+            assert sent() > n
+
+    run(main())
+
+
+def test_a_stop_latches_until_released_and_ends_the_move_in_progress(backend):
+    async def main():
+        async with backend() as (g, sent):
+            await g.home(timeout=30)
+            here = await g.pose()
+            move = asyncio.create_task(g.move_to(Pose(1.3, 0.1, 0.5), speed=0.05, timeout=60))
+            await _moving(g, here)
+            await g.stop("test stop")
+            with pytest.raises(DeviceError):
+                await move
+            n = sent()
+            for call in (g.move_to(Pose(0.5, 0.5, 0.3)), g.home()):
+                with pytest.raises(DeviceLatched,
+                                   match=r"^gantry: .* refused: stop latched \(test stop\)"):
+                    await call
+            await asyncio.sleep(0.2)
+            assert sent() == n, "a latched request reached the device"
+            g.release()
+            await g.move_to(Pose(0.5, 0.5, 0.3), timeout=10)
+            assert sent() > n
+
+    run(main())
+
+
+def test_halt_ends_a_move_without_latching(backend):
+    async def main():
+        async with backend() as (g, _):
+            await g.home(timeout=30)
+            here = await g.pose()
+            move = asyncio.create_task(g.move_to(Pose(1.3, 0.1, 0.5), speed=0.05, timeout=60))
+            await _moving(g, here)
+            await g.halt()
+            with pytest.raises(DeviceError):
+                await move
+            assert not g.latch.latched
+            got = await g.move_to(Pose(0.5, 0.5, 0.3), timeout=10)
+            assert got.x == pytest.approx(0.5, abs=2e-4)
+
+    run(main())

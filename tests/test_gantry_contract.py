@@ -37,10 +37,10 @@ async def sim_backend():
 
 @contextlib.asynccontextmanager
 async def grbl_backend():
+    from test_drv_grbl import SETUPS
+
     from drivers.emulators.grbl import GrblEmulator
     from drivers.gantry.grbl import GrblGantry
-
-    from test_drv_grbl import SETUPS
 
     s = SETUPS["grblhal-wpos"]
     cell = KinematicCell()

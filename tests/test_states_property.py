@@ -148,3 +148,10 @@ class Cell(RuleBasedStateMachine):
 Cell.TestCase.settings = settings(max_examples=200, stateful_step_count=14, deadline=None,
                                   suppress_health_check=list(HealthCheck))
 test_states = Cell.TestCase
+
+
+def test_the_documented_table_is_the_codes_table():
+    from zenpickd.states import markdown_table
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    assert markdown_table() in doc, "docs/architecture.md: paste `python -m zenpickd.states`"

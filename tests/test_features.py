@@ -199,3 +199,36 @@ def test_bad_inputs_are_refused():
         featurize(np.zeros((1, 3, 80, 39)), h, FeatureConfig(use_unknown=True))
     with pytest.raises(ValueError, match="downsample"):
         FeatureConfig(downsample=3)
+
+
+def test_every_layout_option_changes_the_schema_version_or_is_refused():
+    """A schema version names the whole layout: changing any field that shapes the
+    vector gives another version (or a clear refusal), never the same one."""
+    import dataclasses
+
+    from zenpickd.perception.features import (
+        LAYOUT_FIELDS,
+        SCHEMAS,
+        FeatureConfig,
+        feature_length,
+        schema_config,
+        schema_version,
+    )
+
+    base = FeatureConfig()
+    assert schema_version(base) == 1
+    changed = {"slice_rows": 40, "slice_cols": 20, "pixel": 0.004, "downsample": 2,
+               "nlevels": 2, "biort": "near_sym_b", "qshift": "qshift_b", "use_unknown": True}
+    assert set(changed) == set(LAYOUT_FIELDS)
+    for f, v in changed.items():
+        cfg = dataclasses.replace(base, **{f: v})
+        try:
+            v2 = schema_version(cfg)
+        except ValueError as e:
+            assert "no schema version" in str(e)
+            continue
+        assert v2 != 1, f
+    # the finger thickness is the gripper's: it moves the slices, not the layout
+    assert schema_version(dataclasses.replace(base, finger_thickness=0.03)) == 1
+    lengths = {v: feature_length(schema_config(v)) for v in SCHEMAS}
+    assert lengths == {1: 1353, 2: 1953}

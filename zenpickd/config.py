@@ -13,7 +13,14 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 
 class ConfigError(ValueError):
@@ -178,10 +185,41 @@ class LearningConfig(_Strict):
     faster than the trainer)."""
 
 
+SOCKET_MODES = (0o600, 0o660)
+
+
 class ControlConfig(_Strict):
+    """The control socket and the limits that keep any client from exhausting the
+    daemon (see docs/operations.md, "The control socket's limits")."""
+
     socket: Path | None = None
     """Defaults to ``runtime_dir/zenpickd.sock``."""
     mode: int = 0o660
+    """Socket file mode: 0o600 (the daemon's user only) or 0o660 (and its group)."""
+    max_connections: int = Field(default=64, ge=1, le=512)
+    """Open connections at most; at the cap the longest-waiting client is closed
+    for a newcomer, or the newcomer is refused when every connection is busy."""
+    idle_timeout: float = Field(default=60.0, gt=0.0, le=3600.0)
+    """A connection with no request for this long is closed (s)."""
+    read_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
+    """A request line must be complete this long after its first byte (s)."""
+    write_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
+    """A client that does not take a reply for this long is closed (s)."""
+    line_limit: int = Field(default=65536, ge=1024, le=1 << 24)
+    """Longest request line, bytes."""
+    max_depth: int = Field(default=32, ge=2, le=200)
+    """Deepest nesting of arrays and objects in a request."""
+    log_interval: float = Field(default=10.0, gt=0.0, le=3600.0)
+    """Refusals of one kind are logged at most once per interval (s), with a count."""
+
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _mode(cls, v: Any) -> int:
+        if isinstance(v, bool) or not isinstance(v, int) or v not in SOCKET_MODES:
+            shown = oct(v) if isinstance(v, int) and not isinstance(v, bool) else repr(v)
+            raise ValueError(f"{shown} is not an allowed socket mode: use 0o600 or 0o660 "
+                             "(TOML octal)")
+        return v
 
 
 class WatchdogConfig(_Strict):

@@ -1,18 +1,23 @@
 """zenpickctl: operate a running zenpickd over its control socket.
 
-Exit codes: 0 done, 1 the daemon refused (wrong state, failed), 2 usage,
-3 the daemon is not running (no socket, connection refused, timeout).
+Exit codes: 0 done, 1 the daemon refused (wrong state, busy, failed),
+2 usage (bad arguments, a socket path AF_UNIX cannot take, an unusable
+config), 3 no usable answer (no socket, connection refused, no permission,
+closed without a reply, a reply that is not JSON-RPC, no reply in time).
+With ``--json`` stdout gets exactly one JSON object: the result, or
+``{"error": {"kind", "message", "exit", ["code"]}}``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
 
-from zenpickd.control import ControlClient, RpcError
+from zenpickd.control import BadReply, ControlClient, NoReply, RpcError, check_socket_path
 
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
 
@@ -41,6 +46,7 @@ def _default_socket(config: str | None) -> Path:
 
 
 def _fmt_status(s: dict) -> str:
+    """The status as lines for a person (a ``status`` result from the daemon)."""
     lines = [
         f"state     {s.get('state')}  (mode {s.get('mode')})"
         + ("" if s.get("homed", True) else "  gantry NOT HOMED: `zenpickctl home`"),
@@ -70,13 +76,25 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f} %"
 
 
-def main(argv: list[str] | None = None) -> int:
+def _timeout(text: str) -> float:
+    try:
+        t = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(t) or t <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: need a finite number of seconds > 0")
+    return t
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="zenpickctl", description=__doc__.splitlines()[0])
     ap.add_argument("--socket", help="control socket (default: from --config, "
                     "$ZENPICKD_SOCKET, or /run/zenpickd/zenpickd.sock)")
     ap.add_argument("--config", help="zenpickd config file, to find its socket")
-    ap.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
-    ap.add_argument("--json", action="store_true", help="print the raw JSON result")
+    ap.add_argument("--timeout", type=_timeout, default=10.0,
+                    help="seconds to wait for a reply (finite, > 0)")
+    ap.add_argument("--json", action="store_true",
+                    help="print exactly one JSON object: the result or the error")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, helptext in COMMANDS.items():
         p = sub.add_parser(name, help=helptext)
@@ -86,15 +104,64 @@ def main(argv: list[str] | None = None) -> int:
         if name == "calibrate":
             p.add_argument("--points", type=int, default=None,
                            help="grid positions (default: calibration.points of the config)")
+    return ap
+
+
+class _Out:
+    """Where results and failures go: text for a person, or one JSON object."""
+
+    def __init__(self, as_json: bool) -> None:
+        self.json = as_json
+
+    def fail(self, code: int, kind: str, message: str, rpc_code: int | None = None) -> int:
+        _print(f"zenpickctl: {message}", sys.stderr)
+        if self.json:
+            err: dict = {"kind": kind, "message": message, "exit": code}
+            if rpc_code is not None:
+                err["code"] = rpc_code
+            _print(json.dumps({"error": err}), sys.stdout)
+        return code
+
+    def result(self, command: str, result) -> int:
+        if self.json:
+            obj = result if isinstance(result, dict) else {"result": result}
+            _print(json.dumps(obj, default=str), sys.stdout)
+            return EXIT_OK
+        try:
+            if command == "status" and isinstance(result, dict):
+                text = _fmt_status(result)
+            elif isinstance(result, dict):
+                text = "\n".join(f"{k}: {v}" for k, v in result.items())
+            else:
+                text = str(result)
+        except Exception:                    # an odd status from another version: raw
+            text = json.dumps(result, default=str)
+        _print(text, sys.stdout)
+        return EXIT_OK
+
+
+def _print(text: str, stream) -> None:
     try:
-        args = ap.parse_args(argv)
-    except SystemExit as e:
-        return EXIT_USAGE if e.code else EXIT_OK
+        print(text, file=stream, flush=True)
+    except (BrokenPipeError, ValueError):    # a reader that went away, a closed stream
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    out = _Out("--json" in argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as e:                  # argparse has printed the usage on stderr
+        if not e.code:
+            return EXIT_OK                   # --help
+        return out.fail(EXIT_USAGE, "usage", "bad arguments (see --help)")
+    out.json = bool(args.json)
     try:
         path = Path(args.socket) if args.socket else _default_socket(args.config)
+        check_socket_path(path)
     except Exception as err:
-        print(f"zenpickctl: {err}", file=sys.stderr)
-        return EXIT_USAGE
+        return out.fail(EXIT_USAGE, "usage", str(err))
     method = args.command.replace("-", "_")
     params = {}
     timeout = args.timeout
@@ -106,34 +173,32 @@ def main(argv: list[str] | None = None) -> int:
         timeout = max(timeout, 600.0)
     if args.command == "home":
         timeout = max(timeout, 120.0)
-    client = ControlClient(path, timeout=timeout)
     try:
-        result = client.call(method, **params)
-    except (FileNotFoundError, ConnectionRefusedError):
-        print(f"zenpickctl: zenpickd is not running (no daemon at {path})", file=sys.stderr)
-        return EXIT_NO_DAEMON
-    except TimeoutError:
-        print(f"zenpickctl: zenpickd at {path} did not answer within {timeout:g} s",
-              file=sys.stderr)
-        return EXIT_NO_DAEMON
-    except PermissionError:
-        print(f"zenpickctl: no permission for {path} (join the zenpick group)", file=sys.stderr)
-        return EXIT_NO_DAEMON
+        result = ControlClient(path, timeout=timeout).call(method, **params)
     except RpcError as err:
-        if args.json:
-            print(json.dumps({"error": {"code": err.code, "message": err.message}}))
-        print(f"zenpickctl: {args.command} refused: {err.message}", file=sys.stderr)
-        return EXIT_REFUSED
-    if args.json:
-        print(json.dumps(result, indent=None, default=str))
-    elif args.command == "status":
-        print(_fmt_status(result))
-    elif isinstance(result, dict):
-        for k, v in result.items():
-            print(f"{k}: {v}")
-    else:
-        print(result)
-    return EXIT_OK
+        return out.fail(EXIT_REFUSED, "refused", f"{args.command} refused: {err.message}",
+                        err.code)
+    except (FileNotFoundError, ConnectionRefusedError):
+        return out.fail(EXIT_NO_DAEMON, "no_daemon",
+                        f"zenpickd is not running (no daemon at {path})")
+    except TimeoutError:
+        return out.fail(EXIT_NO_DAEMON, "timeout",
+                        f"zenpickd at {path} did not answer within {timeout:g} s")
+    except PermissionError:
+        return out.fail(EXIT_NO_DAEMON, "permission",
+                        f"no permission for {path} (join the zenpick group)")
+    except NoReply as err:
+        return out.fail(EXIT_NO_DAEMON, "no_reply", f"zenpickd at {path}: {err}")
+    except BadReply as err:
+        return out.fail(EXIT_NO_DAEMON, "bad_reply", f"zenpickd at {path}: {err}")
+    except OSError as err:
+        return out.fail(EXIT_NO_DAEMON, "no_daemon", f"cannot reach zenpickd at {path}: {err}")
+    except ValueError as err:
+        return out.fail(EXIT_USAGE, "usage", str(err))
+    except Exception as err:                 # nothing may end in a traceback
+        return out.fail(EXIT_NO_DAEMON, "error", f"talking to zenpickd at {path}: "
+                        f"{type(err).__name__}: {err}")
+    return out.result(args.command, result)
 
 
 if __name__ == "__main__":

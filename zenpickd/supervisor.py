@@ -46,6 +46,8 @@ log = get_logger("zenpickd.supervisor")
 #: Request -> control method name (``zenpickctl`` subcommands map 1:1).
 METHODS = ("status", "start", "stop", "pause", "resume", "calibrate", "home", "estop_reset",
            "model", "mode")
+#: Methods that change nothing (not logged with their caller, unlike the others).
+READ_ONLY = ("status", "model")
 
 
 class Supervisor:
@@ -90,9 +92,10 @@ class Supervisor:
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
         self._store_pool = ThreadPoolExecutor(1, thread_name_prefix="store")
         self._tasks: list[asyncio.Task] = []
-        self.control = ControlServer(cfg.socket_path, cfg.control.mode)
+        self.control = ControlServer(cfg.socket_path, cfg.control)
         for name in METHODS:
-            self.control.register(name, getattr(self, f"rpc_{name}"))
+            self.control.register(name, getattr(self, f"rpc_{name}"),
+                                  changes=name not in READ_ONLY)
 
     # -- compatibility views ---------------------------------------------------------
     @property

@@ -87,7 +87,10 @@ def _timeout(text: str) -> float:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="zenpickctl", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="zenpickctl", description=__doc__.splitlines()[0],
+        epilog="Exit codes: 0 done, 1 the daemon refused, 2 usage, 3 no usable answer "
+               "from the daemon (not running, no permission, no reply, a broken reply).")
     ap.add_argument("--socket", help="control socket (default: from --config, "
                     "$ZENPICKD_SOCKET, or /run/zenpickd/zenpickd.sock)")
     ap.add_argument("--config", help="zenpickd config file, to find its socket")

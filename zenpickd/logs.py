@@ -34,9 +34,11 @@ def _stdlib_name(_logger, _method: str, event_dict: dict) -> dict:
     return event_dict
 
 
-def configure(level: str = "info", json: bool | None = None, stream=None) -> None:
+def configure(level: str = "info", json: bool | None = None, stream=None,
+              hooks: bool = True) -> None:
     """Route structlog and stdlib logging to ``stream`` (stdout by default) as one
-    format; ``json=None`` picks JSON unless the stream is a TTY."""
+    format; ``json=None`` picks JSON unless the stream is a TTY. ``hooks``: log
+    uncaught exceptions (main thread and others) as records too."""
     global _configured
     stream = stream or sys.stdout
     if json is None:
@@ -76,7 +78,8 @@ def configure(level: str = "info", json: bool | None = None, stream=None) -> Non
         logger_factory=structlog.stdlib.LoggerFactory(),
         cache_logger_on_first_use=False,
     )
-    _install_excepthooks()
+    if hooks:
+        _install_excepthooks()
     _configured = True
 
 
@@ -103,7 +106,7 @@ def get_logger(name: str, **ctx):
     """A lazy logger: it follows whatever ``configure()`` set last, so module-level
     loggers created at import time log where the daemon later points them."""
     if not _configured:
-        configure()
+        configure(hooks=False)               # a process that only imports us keeps its hooks
     return structlog.get_logger(name, logger_name=name, **ctx)
 
 

@@ -249,6 +249,43 @@ def test_a_type_error_inside_a_method_is_an_internal_error_not_bad_params(served
     assert err.value.code == INTERNAL_ERROR
 
 
+def test_a_result_json_cannot_hold_is_an_internal_error_and_the_connection_goes_on(served):
+    s = served()
+
+    async def odd():
+        return {(1, 2): "tuple keys"}
+
+    s.on_loop(lambda: s.srv.register("odd", odd, changes=False))
+    replies = _raw(s.path, _req("odd", 1) + _req("status", 2))
+    assert _codes(replies) == [INTERNAL_ERROR, None] and replies[0]["id"] == 1
+
+
+def test_a_stale_socket_file_is_replaced_and_stop_removes_only_ours(served, tmp_path):
+    s = served()
+    s.on_loop(lambda: None)
+    path = s.path
+    asyncio.run_coroutine_threadsafe(s.srv.stop(), s.loop).result(5)
+    assert not path.exists()
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))                    # a file left by a daemon that was killed
+    stale.close()
+    asyncio.run_coroutine_threadsafe(s.srv.start(), s.loop).result(5)
+    assert ControlClient(path).call("status")["state"] == "idle"
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o660
+
+
+def test_a_socket_path_too_long_for_af_unix_is_refused_by_name(tmp_path):
+    long = tmp_path / ("x" * 120)
+    with pytest.raises(cfgmod.ConfigError, match=r"control\.socket = .*AF_UNIX allows 107"):
+        cfgmod.parse({"control": {"socket": str(long)}})
+
+    async def main():
+        await ControlServer(long).start()
+
+    with pytest.raises(ValueError, match="AF_UNIX allows 107"):
+        asyncio.run(main())
+
+
 # -- nesting ------------------------------------------------------------------------------------
 def test_too_deep_counts_brackets_outside_strings_only():
     assert not too_deep(b"[" * 32 + b"]" * 32, 32)

@@ -186,6 +186,8 @@ class LearningConfig(_Strict):
 
 
 SOCKET_MODES = (0o600, 0o660)
+UNIX_PATH_MAX = 107
+"""Longest AF_UNIX socket path in bytes (sun_path holds 108 with its NUL)."""
 
 
 class ControlConfig(_Strict):
@@ -211,6 +213,13 @@ class ControlConfig(_Strict):
     """Deepest nesting of arrays and objects in a request."""
     log_interval: float = Field(default=10.0, gt=0.0, le=3600.0)
     """Refusals of one kind are logged at most once per interval (s), with a count."""
+
+    @field_validator("socket")
+    @classmethod
+    def _socket(cls, v: Path | None) -> Path | None:
+        if v is not None and len(os.fsencode(v)) > UNIX_PATH_MAX:
+            raise ValueError(f"{len(os.fsencode(v))} bytes: AF_UNIX allows {UNIX_PATH_MAX}")
+        return v
 
     @field_validator("mode", mode="before")
     @classmethod

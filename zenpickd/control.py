@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from zenpickd.config import SOCKET_MODES, ControlConfig
+from zenpickd.config import SOCKET_MODES, UNIX_PATH_MAX, ControlConfig
 from zenpickd.logs import RateLimited, get_logger
 
 PARSE_ERROR = -32700
@@ -48,9 +48,6 @@ INTERNAL_ERROR = -32603
 REFUSED = -32000  # the daemon understood and refuses (wrong state, e.g.)
 BUSY = -32001     # no connection slot free (or the daemon is out of file descriptors)
 TIMEOUT = -32002  # closed: idle, or a request line that did not complete in time
-
-#: Longest AF_UNIX path in bytes (sun_path is 108 bytes with its terminating NUL).
-UNIX_PATH_MAX = 107
 
 _CHUNK = 65536
 _SHORT = 120                           # longest client-supplied text echoed or logged
@@ -160,6 +157,7 @@ class ControlServer:
         self._ino: int | None = None
         self._accept_task: asyncio.Task | None = None
         self._conns: dict[_Conn, None] = {}       # insertion-ordered set
+        self._tasks: set[asyncio.Task] = set()    # one per connection, until it has ended
         self._spare: int | None = None            # a file descriptor held for EMFILE
         self.limited = RateLimited(log, self.settings.log_interval, burst=1)
         self.commands_log = RateLimited(log, self.settings.log_interval, burst=20)
@@ -190,6 +188,7 @@ class ControlServer:
         path = check_socket_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        tmp: Path | None = None
         try:
             tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
             try:
@@ -207,6 +206,9 @@ class ControlServer:
             sock.setblocking(False)
         except BaseException:
             sock.close()
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
             raise
         self._sock = sock
         self._ino = os.stat(path).st_ino
@@ -225,7 +227,7 @@ class ControlServer:
             with contextlib.suppress(BaseException):
                 await self._accept_task
             self._accept_task = None
-        tasks = [c.task for c in self._conns if c.task is not None]
+        tasks = list(self._tasks)            # those ended for a newcomer included
         for t in tasks:
             t.cancel()
         if tasks:
@@ -275,7 +277,14 @@ class ControlServer:
                 await asyncio.sleep(backoff)
                 continue
             backoff = 0.0
-            self._admit(conn)
+            try:
+                self._admit(conn)
+            except Exception as err:           # never let one client end the accepting
+                with contextlib.suppress(OSError):
+                    conn.close()
+                self._count("admit_failed")
+                self.limited("admit_failed", "control_admit_failed", level="error",
+                             exc_info=err)
             await asyncio.sleep(0)             # a burst of clients: let them be served
 
     def _shed_one(self) -> None:
@@ -314,6 +323,8 @@ class ControlServer:
         c = _Conn(sock, peer, now, waiting=now)
         self._conns[c] = None
         c.task = asyncio.get_running_loop().create_task(self._serve(c), name="control-conn")
+        self._tasks.add(c.task)
+        c.task.add_done_callback(self._tasks.discard)
 
     # -- one connection -----------------------------------------------------------------
     async def _serve(self, c: _Conn) -> None:
@@ -362,6 +373,10 @@ class ControlServer:
                     return
         except (ConnectionError, OSError):
             pass
+        except Exception as err:                 # a bug here ends one connection, no more
+            self._count("connection_failed")
+            self.limited("connection_failed", "control_connection_failed", level="error",
+                         exc_info=err, **c.peer.fields())
         finally:
             self._close(c)
 
@@ -375,7 +390,15 @@ class ControlServer:
         reply = await self.handle_line(line, c.peer)
         if reply is None:
             return True
-        return await self._send(c, _encode(reply))
+        try:
+            data = _encode(reply)
+        except (TypeError, ValueError, RecursionError) as err:   # a result JSON cannot hold
+            self._count("unencodable")
+            self.limited("unencodable", "control_reply_unencodable", level="error",
+                         error=_short(repr(err)))
+            data = _encode(_error(reply.get("id"), INTERNAL_ERROR,
+                                  f"the reply could not be encoded: {_short(str(err))}"))
+        return await self._send(c, data)
 
     def _line_too_long(self, c: _Conn) -> None:
         lim = self.settings.line_limit

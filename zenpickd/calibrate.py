@@ -10,6 +10,8 @@ sim backends alike.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy import ndimage
 
@@ -183,6 +185,7 @@ async def run_calibration(
         raise CalibrationError(f"sphere found at only {len(surf)} of {n} positions")
     args = (np.array(surf), np.array(centres), radius)
     calib = await off_loop(lambda: fit_sphere_positions(*args, refine=refine, max_rms=max_rms))
+    calib = dataclasses.replace(calib, image_size=tuple(np.shape(background)))
     log.info("calibrated", positions=len(surf), rms_m=calib.rms, max_m=calib.max_residual)
     if out_path is not None:
         calib.save(out_path)

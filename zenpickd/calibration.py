@@ -72,13 +72,17 @@ def _apply(M: np.ndarray, cam: np.ndarray) -> np.ndarray:
 class ProjectiveCalibration:
     """The fitted map [x y z 1] ~ matrix @ [u v 1/z' 1].
 
-    matrix: (4, 4); rms, max_residual: 3-D residuals of the fit points (m).
+    matrix: (4, 4); rms, max_residual: 3-D residuals of the fit points (m);
+    image_size: (height, width) px of the depth frames it was fitted on (None
+    in files written before it was stored): a frame of another size cannot
+    be projected with it.
     """
 
     matrix: np.ndarray
     rms: float
     max_residual: float
     n_points: int = 0
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         m = np.array(self.matrix, dtype=np.float64)
@@ -88,6 +92,12 @@ class ProjectiveCalibration:
             raise CalibrationError("matrix is singular: not a projective transformation")
         m.setflags(write=False)
         object.__setattr__(self, "matrix", m)
+        if self.image_size is not None:
+            hw = tuple(int(v) for v in self.image_size)
+            if len(hw) != 2 or min(hw) < 1:
+                raise CalibrationError(f"image_size must be (height, width) > 0 px, got "
+                                       f"{self.image_size}")
+            object.__setattr__(self, "image_size", hw)
         inv = np.linalg.inv(m)
         inv.setflags(write=False)
         object.__setattr__(self, "_inv", inv)
@@ -136,6 +146,7 @@ class ProjectiveCalibration:
             "rms_m": float(self.rms),
             "max_residual_m": float(self.max_residual),
             "n_points": int(self.n_points),
+            "image_size": None if self.image_size is None else list(self.image_size),
         }
 
     @classmethod
@@ -154,6 +165,8 @@ class ProjectiveCalibration:
                 rms=float(d["rms_m"]),
                 max_residual=float(d["max_residual_m"]),
                 n_points=int(d.get("n_points", 0)),
+                image_size=None if d.get("image_size") is None
+                else tuple(int(v) for v in d["image_size"]),
             )
         except (KeyError, TypeError, ValueError) as e:
             if isinstance(e, CalibrationError):

@@ -165,6 +165,26 @@ class PickingConfig(_Strict):
     """Add the unknown-mask slices as features (the paper's shadow fix)."""
 
 
+class FramesConfig(_Strict):
+    """The check every depth frame passes before it is planned on
+    (``zenpickd.perception.frames``): readings outside [min_range, max_range] m
+    are invalid; a frame with less than ``min_valid`` valid pixels, or of another
+    size than the calibration's, is refused (no plan, no attempt stored);
+    ``fault_after`` refused frames in a row are a safe stop."""
+
+    min_range: float = Field(default=0.4, gt=0.0)
+    max_range: float = Field(default=4.0, gt=0.0, lt=100.0)
+    min_valid: float = Field(default=0.3, gt=0.0, le=1.0)
+    fault_after: int = Field(default=50, ge=1)
+
+    @model_validator(mode="after")
+    def _range(self) -> FramesConfig:
+        if not self.min_range < self.max_range:
+            raise ValueError(f"frames.min_range {self.min_range} must be < frames.max_range "
+                             f"{self.max_range}")
+        return self
+
+
 class LearningConfig(_Strict):
     schedule: Literal["interval", "every-n", "never"] = "interval"
     interval: float = Field(default=10.0, gt=0.0)
@@ -202,6 +222,7 @@ class Config(_Strict):
     sim: SimConfig = Field(default_factory=SimConfig)
     picking: PickingConfig = Field(default_factory=PickingConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    frames: FramesConfig = Field(default_factory=FramesConfig)
     learning: LearningConfig = Field(default_factory=LearningConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)

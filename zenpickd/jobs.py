@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.errors import DeviceFault
 from drivers.gantry.base import Pose
 from zenpickd.logs import get_logger
 from zenpickd.picking import PickResult
@@ -97,6 +98,15 @@ class PickingJob:
                 fn(sup, res)
             except Exception:
                 log.exception("observer_failed")
+        n_bad = sup.stats.frame(res.bad_frame, res.reason)
+        if res.bad_frame:
+            log.warning("bad_frame", reason=res.reason, in_a_row=n_bad)
+            if n_bad >= sup.cfg.frames.fault_after:
+                raise DeviceFault(sup.devices.camera.name,
+                                  f"{n_bad} bad depth frames in a row: {res.reason}")
+            # never advance the belt unseen: wait for a good frame
+            await sup.devices.clock.sleep(sup.cfg.picking.empty_wait)
+            return
         if not res.attempted:
             log.info("nothing_to_pick", reason=res.reason, mode=sup.mode)
             if sup.mode == "clean":

@@ -95,6 +95,8 @@ class PickResult:
     plan: Any = None
     encoder_at_capture: float = 0.0
     attempt_id: int | None = None
+    bad_frame: bool = False
+    """The frame failed the frame check: nothing was planned, nothing is stored."""
 
     @property
     def attempted(self) -> bool:
@@ -147,11 +149,13 @@ class Picker:
 
     def __init__(self, *, camera, gantry, gripper, plc, clock, planner, model_slot,
                  geometry: FingerGeometry, limits: MotionLimits, settings: PickSettings,
-                 rng: np.random.Generator, executor=None) -> None:
+                 rng: np.random.Generator, executor=None, frame_limits=None) -> None:
         self.camera, self.gantry, self.gripper, self.plc = camera, gantry, gripper, plc
         self.clock, self.planner, self.model_slot = clock, planner, model_slot
         self.geometry, self.limits, self.s = geometry, limits, settings
         self.rng, self.executor = rng, executor
+        self.frame_limits = frame_limits
+        """``perception.frames.FrameLimits`` every frame is checked against (None: none)."""
         self.phase: Phase = Phase.WAIT
         self.on_phase: list = []
         """Callables ``f(phase)`` run as each phase begins (tests inject faults there)."""
@@ -220,12 +224,21 @@ class Picker:
         frame = await self._timed(Phase.CAPTURE, self.camera.capture(timeout=self.s.phase_timeout),
                                   phases)
         enc0 = 0.5 * (enc_before + await self.plc.belt_position())
+        depth = frame.depth
+        if self.frame_limits is not None:
+            from zenpickd.perception.frames import check_frame
+
+            check = check_frame(depth, self.frame_limits)
+            if not check.ok:
+                return PickResult("nothing", f"bad_frame: {check.reason}", phases=phases,
+                                  encoder_at_capture=enc0, bad_frame=True)
+            depth = check.depth
         model = self.model_slot.current() if self.model_slot is not None else None
         loop = asyncio.get_running_loop()
         w0 = time.perf_counter()
         plan = await self._timed(
             Phase.PLAN,
-            loop.run_in_executor(self.executor, self.planner.plan, frame.depth, model, self.rng),
+            loop.run_in_executor(self.executor, self.planner.plan, depth, model, self.rng),
             phases,
         )
         plan_wall = time.perf_counter() - w0

@@ -269,11 +269,21 @@ class Supervisor:
             lift_height=p.lift_height, chute=tuple(cfg.gantry.chute),
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
             release_dwell=p.release_dwell)
+        from zenpickd.perception.frames import FrameLimits
+
+        f = cfg.frames
+        shape = getattr(self.calibration, "image_size", None)
+        if self.calibration is not None and shape is None:
+            log.warning("calibration_without_image_size", path=str(cfg.calibration_path),
+                        hint="written by an older version: frames are not checked against "
+                             "its size; re-calibrate")
         d = self.devices
         self.picker = Picker(camera=d.camera, gantry=d.gantry, gripper=d.gripper, plc=d.plc,
                              clock=d.clock, planner=self.planner, model_slot=self.training,
                              geometry=self.geometry, limits=limits_of(cfg), settings=settings,
-                             rng=self.rng, executor=self._perception_pool)
+                             rng=self.rng, executor=self._perception_pool,
+                             frame_limits=FrameLimits(f.min_range, f.max_range, f.min_valid,
+                                                      shape))
 
     async def _load_calibration(self) -> None:
         from zenpickd.calibration import CalibrationError, ProjectiveCalibration
@@ -469,6 +479,10 @@ class Supervisor:
                 latch = getattr(dev, "latch", None)
                 if latch is not None:
                     drivers[name]["latched"] = latch.reason
+            bad = self.stats.bad_frames_in_a_row
+            if bad and drivers.get("camera", {}).get("state") == HealthState.OK.value:
+                drivers["camera"] = Health(HealthState.DEGRADED, f"{bad} bad frames in a row: "
+                                           f"{self.stats.last_bad_frame}").as_dict()
         g = self.devices.gantry if self.devices is not None else None
         tr = self.training
         return {

@@ -602,3 +602,18 @@ def fit_gripper_opening(commanded, sensed, *, yaw_offset: float = 0.0) -> Grippe
     scale, offset = np.polyfit(s, c, 1)
     return GripperCalibration(yaw_offset=yaw_offset, opening_scale=float(scale),
                               opening_offset=float(offset))
+
+
+def share_in_view(calib: ProjectiveCalibration, extent: tuple[float, float, float, float],
+                  image_size: tuple[int, int], n: int = 21) -> float:
+    """Share of an ``n`` x ``n`` lattice of belt points (z = 0) over ``extent``
+    (x_min, x_max, y_min, y_max, m) that the camera sees inside its image of
+    ``image_size`` (height, width) px, in front of it."""
+    x0, x1, y0, y1 = extent
+    xs, ys = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+    pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    uvz = calib.inverse(pts)
+    h, w = image_size
+    ok = (np.isfinite(uvz).all(axis=1) & (uvz[:, 2] > 0) & (uvz[:, 0] >= 0) & (uvz[:, 0] < w)
+          & (uvz[:, 1] >= 0) & (uvz[:, 1] < h))
+    return float(ok.mean())

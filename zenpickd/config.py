@@ -27,7 +27,8 @@ def _env_dir(var: str, default: str) -> Path:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # numbers must be finite: inf and nan are refused for every float key
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class CellConfig(_Strict):
@@ -233,8 +234,10 @@ class Config(_Strict):
         g = self.gripper_geometry
         if g.max_opening >= 2 * g.finger_length:
             raise ValueError(
-                f"gripper_geometry.max_opening={g.max_opening} must be < 2*finger_length"
+                f"gripper_geometry.max_opening = {g.max_opening}: must be < 2 x "
+                f"gripper_geometry.finger_length = {2 * g.finger_length}"
             )
+        _check_geometry(self)
         return self
 
     def calibration_volume(self) -> dict[str, tuple[float, float]]:
@@ -266,6 +269,36 @@ class Config(_Strict):
         return self.cell.state_dir / "models"
 
 
+def _check_geometry(cfg: Config) -> None:
+    """Every pose the daemon will command from config lies inside the gantry's
+    travel, and the grid lies under it; ValueError naming the key and the limit."""
+    tr, gc = cfg.gantry.travel, cfg.gantry
+
+    def inside(key: str, axis: str, v: float) -> None:
+        lo, hi = getattr(tr, axis)
+        if not lo <= v <= hi:
+            raise ValueError(f"{key} = {v:g}: outside gantry.travel.{axis} [{lo:g}, {hi:g}]")
+
+    for key in ("chute", "park"):
+        for axis, v in zip(("x", "y", "z"), getattr(gc, key), strict=True):
+            inside(f"gantry.{key}.{axis}", axis, v)
+    inside("gantry.safe_z", "z", gc.safe_z)
+    inside("picking.lift_height", "z", cfg.picking.lift_height)
+    gr = cfg.grid
+    for axis, lo, n in (("x", gr.x0, gr.nx), ("y", gr.y0, gr.ny)):
+        hi = lo + n * gr.cell
+        t = getattr(tr, axis)
+        if lo < t[0] - 1e-9 or hi > t[1] + 1e-9:
+            raise ValueError(f"grid: {axis} from {lo:g} to {hi:g} m is not under "
+                             f"gantry.travel.{axis} [{t[0]:g}, {t[1]:g}]")
+    for key, (lo, hi) in cfg.calibration_volume().items():
+        axis = key[0]
+        if not lo < hi:
+            raise ValueError(f"calibration.{key} = [{lo:g}, {hi:g}]: need min < max")
+        inside(f"calibration.{key}[0]", axis, lo)
+        inside(f"calibration.{key}[1]", axis, hi)
+
+
 def _describe(err: ValidationError, data: dict) -> str:
     lines = []
     for e in err.errors():
@@ -273,8 +306,10 @@ def _describe(err: ValidationError, data: dict) -> str:
         value = e.get("input")
         if e["type"] == "extra_forbidden":
             lines.append(f"unknown key {loc!r} (value {value!r})")
+        elif not loc:      # a rule across keys: its message names them (not the whole config)
+            lines.append(str(e["msg"]).removeprefix("Value error, "))
         else:
-            lines.append(f"{loc or '<root>'} = {value!r}: {e['msg']}")
+            lines.append(f"{loc} = {value!r}: {e['msg']}")
     return "; ".join(lines)
 
 

@@ -151,6 +151,7 @@ async def calibrate_job(sup, points: int):
     """Calibrate in the configured volume with the background taken parked;
     returns the fit (saved and in use)."""
     from zenpickd.calibrate import run_calibration
+    from zenpickd.calibration import CalibrationError
 
     cfg, d = sup.cfg, sup.devices
     px, py, pz = cfg.gantry.park
@@ -159,6 +160,9 @@ async def calibrate_job(sup, points: int):
         out_path=cfg.calibration_path, park=Pose(px, py, pz, 0.0),
         radius=cfg.calibration.sphere_radius, timeout=cfg.picking.phase_timeout,
         fit_in=sup.in_executor, **cfg.calibration_volume())
+    why = sup.grid_out_of_view(cal)
+    if why:
+        raise CalibrationError(f"calibrated (saved to {cfg.calibration_path}), but {why}")
     sup.calibration = cal
     await sup.build_planner()
     log.info("calibrated", rms_m=cal.rms, max_residual_m=cal.max_residual)

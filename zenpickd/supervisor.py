@@ -32,7 +32,7 @@ from drivers.gripper.geometry import FingerGeometry
 from drivers.health import Health, HealthState
 from zenpickd import jobs, safety
 from zenpickd.belt import MODES, Belt
-from zenpickd.config import MAX_CAL_POINTS, MIN_CAL_POINTS, Config
+from zenpickd.config import MAX_CAL_POINTS, MIN_CAL_POINTS, Config, ConfigError
 from zenpickd.control import INVALID_PARAMS, REFUSED, ControlServer, RpcError
 from zenpickd.logs import get_logger
 from zenpickd.notify import Notifier
@@ -42,6 +42,11 @@ from zenpickd.stats import PickStats
 from zenpickd.wiring import Devices, build_devices, limits_of, stop_emulators
 
 log = get_logger("zenpickd.supervisor")
+
+class StartupError(Exception):
+    """The daemon cannot start with this config, directory or backend: it exits 2
+    with this one line (not a fault to wait in: nothing a reset could fix)."""
+
 
 #: Request -> control method name (``zenpickctl`` subcommands map 1:1).
 METHODS = ("status", "start", "stop", "pause", "resume", "calibrate", "home", "estop_reset",
@@ -110,22 +115,51 @@ class Supervisor:
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self.request_stop, sig.name)
-        self.cfg.cell.state_dir.mkdir(parents=True, exist_ok=True)
         log.info("starting", config_cell=self.cfg.cell.name, pid=os.getpid(),
                  state_dir=str(self.cfg.cell.state_dir))
-        await self._open_store()
-        await self.control.start()
-        self._spawn(self.loop_health.run(), "loop_health")
-        if self.progress:
-            self._spawn(self._progress(), "progress")
         try:
-            await self._bring_up()
-        except Exception as err:
-            log.exception("bring_up_failed", error=str(err))
-            await self.safe_stop(f"bring-up failed: {err}")
+            await self._open_files()
+            self._spawn(self.loop_health.run(), "loop_health")
+            if self.progress:
+                self._spawn(self._progress(), "progress")
+            try:
+                await self._bring_up()
+            except StartupError:
+                raise
+            except Exception as err:
+                log.exception("bring_up_failed", error=str(err))
+                await self.safe_stop(f"bring-up failed: {err}")
+        except StartupError as err:
+            log.error("cannot_start", reason=str(err))
+            print(f"zenpickd: cannot start: {err}", file=sys.stderr)
+            self.exit_code = 2
+            self.request_stop("cannot start")
         await self._stop.wait()
         await self._shutdown()
         return self.exit_code
+
+    async def _open_files(self) -> None:
+        """State directory, attempt store, control socket: StartupError naming the
+        path when one cannot be used."""
+        from zenpickd.learning.store import StoreError
+
+        cfg = self.cfg
+        for what, d in (("cell.state_dir", cfg.cell.state_dir),
+                        ("control socket directory", cfg.socket_path.parent)):
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise StartupError(f"{what} {d}: {err.strerror or err}") from None
+            if not os.access(d, os.W_OK | os.X_OK):
+                raise StartupError(f"{what} {d}: not writable by uid {os.getuid()}")
+        try:
+            await self._open_store()
+        except (StoreError, OSError) as err:
+            raise StartupError(f"attempt store {cfg.db_path}: {err}") from None
+        try:
+            await self.control.start()
+        except OSError as err:
+            raise StartupError(f"control socket {cfg.socket_path}: {err}") from None
 
     def request_stop(self, why: str = "request") -> None:
         if not self._stop.is_set():
@@ -180,8 +214,11 @@ class Supervisor:
         from zenpickd.training import Training
 
         if self.devices is None:
-            self.devices = await asyncio.get_running_loop().run_in_executor(
-                None, build_devices, cfg)
+            try:
+                self.devices = await asyncio.get_running_loop().run_in_executor(
+                    None, build_devices, cfg)
+            except ConfigError as err:
+                raise StartupError(str(err)) from None
         d = self.devices
         for name, dev in d.items():
             await self._connect_with_backoff(name, dev)
@@ -247,6 +284,20 @@ class Supervisor:
                                np.random.default_rng(0))
         log.info("planner_ready", warmup_s=round(time.perf_counter() - t0, 3))
 
+    def grid_out_of_view(self, cal) -> str:
+        """Why ``[grid]`` is unusable with calibration ``cal`` (less than half of its
+        belt area in the camera's image), or "" when it is fine or cannot be told."""
+        from zenpickd.calibration import share_in_view
+        from zenpickd.perception.grid import Grid
+
+        if cal is None or cal.image_size is None:
+            return ""
+        share = share_in_view(cal, Grid(**self.cfg.grid.model_dump()).extent, cal.image_size)
+        if share >= 0.5:
+            return ""
+        return (f"grid: only {100 * share:.0f} % of the grid's belt area (grid.x0, y0, nx, ny,"
+                f" cell) is in the camera's view; fix [grid] or the camera")
+
     def _make_planner(self) -> None:
         from zenpickd.gripper import GripperModel
         from zenpickd.perception.features import FeatureConfig
@@ -294,10 +345,14 @@ class Supervisor:
             return
         if path.exists():
             try:
-                self.calibration = ProjectiveCalibration.load(path)
+                cal = ProjectiveCalibration.load(path)
             except (CalibrationError, ValueError, OSError) as err:
                 log.error("calibration_unusable", path=str(path), error=str(err))
                 return
+            why = self.grid_out_of_view(cal)
+            if why:
+                raise StartupError(f"{why} (calibration {path})")
+            self.calibration = cal
         await self.build_planner()
         log.info("calibration_loaded", path=str(path),
                  rms_m=getattr(self.calibration, "rms", None))

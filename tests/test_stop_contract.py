@@ -251,3 +251,31 @@ def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
         world.close()
 
     asyncio.run(main())
+
+
+def test_low_disk_pauses_picking_cleanly_and_refuses_to_resume(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, p_hold=1.0, disk={"period": 0.05})
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        await sup.rpc_start()
+        await _until(lambda: sup.stats.picks >= 2, "picking")
+        sup.disk.pause_free = 2**62              # the state directory's disk is "full"
+        sup.disk.warn_free = 2**62
+        await _until(lambda: sup.state.label == "paused", "paused at a safe point")
+        n = len(world.commands)
+        from zenpickd.control import RpcError
+        for call in (sup.rpc_resume(), sup.rpc_start()):
+            with pytest.raises(RpcError, match=r"refused: .* MB free on .* < disk.pause_free"):
+                await call
+        st = await sup.rpc_status()
+        assert "picking paused" in st["disk"]["warning"] and st["state"] == "paused"
+        await sup.devices.clock.sleep(1.0)
+        assert world.commands[n:] == []
+        sup.disk.pause_free = sup.disk.warn_free = 0   # space again
+        assert (await sup.rpc_resume())["state"] == "picking"
+        await sup.rpc_stop()
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())

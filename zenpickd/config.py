@@ -186,6 +186,23 @@ class FramesConfig(_Strict):
         return self
 
 
+class DiskConfig(_Strict):
+    """Free space on the state directory's file system (bytes): below ``warn_free``
+    status warns; below ``pause_free`` picking pauses at its next safe point and
+    will not start or resume, before the attempt store can fail."""
+
+    warn_free: int = Field(default=2 * 1024**3, ge=0)
+    pause_free: int = Field(default=512 * 1024**2, ge=0)
+    period: float = Field(default=10.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _order(self) -> DiskConfig:
+        if self.pause_free > self.warn_free:
+            raise ValueError(f"disk.pause_free {self.pause_free} must be <= disk.warn_free "
+                             f"{self.warn_free}")
+        return self
+
+
 class LearningConfig(_Strict):
     schedule: Literal["interval", "every-n", "never"] = "interval"
     interval: float = Field(default=10.0, gt=0.0)
@@ -224,6 +241,7 @@ class Config(_Strict):
     picking: PickingConfig = Field(default_factory=PickingConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     frames: FramesConfig = Field(default_factory=FramesConfig)
+    disk: DiskConfig = Field(default_factory=DiskConfig)
     learning: LearningConfig = Field(default_factory=LearningConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)

@@ -49,6 +49,52 @@ async def plc_heartbeat(plc, safe_stop: SafeStop, *, period: float = 0.1,
         await asyncio.sleep(period)
 
 
+class DiskGuard:
+    """Watches the free space where the attempts are stored (``shutil.disk_usage``
+    every ``period`` s). ``low`` below ``pause_free`` bytes (``on_low`` is called
+    once as it goes low: the supervisor pauses picking); ``warning`` below
+    ``warn_free``. Thresholds are attributes: a test or an operator tool may
+    change them."""
+
+    def __init__(self, path, warn_free: int, pause_free: int, period: float,
+                 on_low: Callable[[str], Awaitable[None]]) -> None:
+        self.path, self.period, self.on_low = path, period, on_low
+        self.warn_free, self.pause_free = warn_free, pause_free
+        self.free: int | None = None
+        self.low = False
+        self.warning: str | None = None
+
+    def check(self) -> None:
+        import shutil
+
+        try:
+            self.free = shutil.disk_usage(self.path).free
+        except OSError as err:
+            self.warning = f"cannot read free space of {self.path}: {err}"
+            return
+        mb = self.free / 2**20
+        self.low = self.free < self.pause_free
+        if self.low:
+            self.warning = (f"{mb:.0f} MB free on {self.path} < disk.pause_free "
+                            f"{self.pause_free / 2**20:.0f} MB: picking paused")
+        elif self.free < self.warn_free:
+            self.warning = (f"{mb:.0f} MB free on {self.path} < disk.warn_free "
+                            f"{self.warn_free / 2**20:.0f} MB")
+        else:
+            self.warning = None
+
+    async def run(self) -> None:
+        was_low = False
+        while True:
+            self.check()
+            if self.warning:
+                log.warning("disk_space", warning=self.warning, free_bytes=self.free)
+            if self.low and not was_low:
+                await self.on_low(self.warning or "disk low")
+            was_low = self.low
+            await asyncio.sleep(self.period)
+
+
 class LoopHealth:
     """Measures the event loop's lag every ``tick`` s; feeds systemd's watchdog
     (with a status line) while the lag stays below ``lag_fault``; logs lags above

@@ -84,6 +84,7 @@ class Supervisor:
         """File for the trainer subprocess's logs (None: inherit ours)."""
         self.rng = np.random.default_rng(cfg.picking.seed)
         self.feature_schema: int | None = None
+        self.disk: safety.DiskGuard | None = None
         self.loop_health = safety.LoopHealth(self.notifier, self._status_line,
                                              lag_warn=cfg.watchdog.lag_warn,
                                              lag_fault=cfg.watchdog.lag_fault)
@@ -226,6 +227,11 @@ class Supervisor:
         self._spawn(safety.plc_heartbeat(d.plc, self.safe_stop, in_fault=in_fault),
                     "plc_heartbeat")
         self._spawn(safety.estop_monitor(d.plc, self.safe_stop, in_fault=in_fault), "estop")
+        dc = cfg.disk
+        self.disk = safety.DiskGuard(cfg.cell.state_dir, dc.warn_free, dc.pause_free, dc.period,
+                                     self._disk_low)
+        self.disk.check()
+        self._spawn(self.disk.run(), "disk")
         await d.plc.belt_halt()
         self.belt = Belt(d.plc, d.clock, cfg.picking.belt_speed, cfg.picking.clean_advance)
         fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
@@ -444,6 +450,13 @@ class Supervisor:
                  new=f"{t.new[0].value}/{t.new[1].value}", request=t.request,
                  detail=t.detail or None)
 
+    def _check(self, request: str) -> None:
+        """RpcError(REFUSED) with the table's reason unless ``request`` is allowed now."""
+        try:
+            self.state.check(request)
+        except Refused as err:
+            raise RpcError(REFUSED, str(err)) from None
+
     def _request(self, request: str, detail: str = ""):
         try:
             return self.state.apply(request, detail)
@@ -511,6 +524,20 @@ class Supervisor:
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(dev.halt(), 3.0)
 
+    async def _disk_low(self, why: str) -> None:
+        """Free space ran low: pause picking at its next safe point (cleanly, before
+        the store can fail)."""
+        if self.state.allowed("pause") and self.state.job is Job.PICKING:
+            self.state.apply("pause", why)
+            if self._picking is not None:
+                self._picking.wake()
+
+    def _refuse_if_disk_low(self, what: str) -> None:
+        if self.disk is not None:
+            self.disk.check()
+            if self.disk.low:
+                raise RpcError(REFUSED, f"{what} refused: {self.disk.warning}")
+
     async def record(self, res, label: int) -> int:
         att = jobs.attempt_of(res, label, self.feature_schema, self.devices.clock.now(),
                               self.mode)
@@ -553,13 +580,16 @@ class Supervisor:
             "calibrated": self.planner is not None,
             "clock_s": self.devices.clock.now() if self.devices else None,
             "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
+            "disk": None if self.disk is None else {"free_bytes": self.disk.free,
+                                                    "warning": self.disk.warning},
         }
 
     async def rpc_start(self) -> dict:
         if self.state.machine is Machine.FAULT:
             await self.rpc_estop_reset()
         st = self.state
-        st.check("start")
+        self._check("start")
+        self._refuse_if_disk_low("start")
         if self.planner is None:
             raise RpcError(REFUSED, "not calibrated: run `zenpickctl calibrate` first")
         if st.job is Job.PICKING:
@@ -611,6 +641,8 @@ class Supervisor:
         return out
 
     async def rpc_resume(self) -> dict:
+        self._check("resume")
+        self._refuse_if_disk_low("resume")
         self._request("resume")
         if self._picking is not None:
             self._picking.wake()
@@ -627,7 +659,7 @@ class Supervisor:
         """Leave FAULT after the checks: e-stop released, faulted devices reset,
         latches released. Moves nothing."""
         st = self.state
-        st.check("estop_reset")
+        self._check("estop_reset")
         if st.machine is not Machine.FAULT:
             return {"state": st.label}
         if self.devices is None:

@@ -84,11 +84,13 @@ class DiskGuard:
             self.warning = None
 
     async def run(self) -> None:
-        was_low = False
+        was_low, said = False, None
         while True:
             self.check()
-            if self.warning:
+            kind = "low" if self.low else "warn" if self.warning else None
+            if kind != said:                       # log each change once, not every period
                 log.warning("disk_space", warning=self.warning, free_bytes=self.free)
+                said = kind
             if self.low and not was_low:
                 await self.on_low(self.warning or "disk low")
             was_low = self.low

@@ -2,6 +2,11 @@
 
 Used by the simulated world to move the gripper and by the wire-level
 emulators (CANopen drives, GRBL controller) that sit in front of it.
+``GantryModel.command`` moves axes together on one time base; the
+per-axis methods (``command_axis``, ``stop_axis``) move one axis on its own
+trapezoid with its own speed, acceleration and deceleration, starting from
+its current velocity, as an independent servo drive does; ``follow`` takes
+axes from an outside source (drives in other processes).
 Units: metres, radians, seconds.
 """
 
@@ -68,6 +73,76 @@ def _min_time(d: float, v: float, a: float) -> float:
     return d / v + v / a
 
 
+@dataclass(frozen=True)
+class Segment:
+    """Constant acceleration ``a`` for ``dur`` s from position ``p``, velocity ``v``."""
+
+    dur: float
+    p: float
+    v: float
+    a: float
+
+    def at(self, t: float) -> tuple[float, float]:
+        return self.p + self.v * t + 0.5 * self.a * t * t, self.v + self.a * t
+
+
+def plan_axis(p0: float, v0: float, end: float, v: float, a: float, d: float) -> list[Segment]:
+    """Segments from (``p0``, ``v0``) to rest at ``end`` with speed limit ``v``,
+    acceleration ``a`` and deceleration ``d`` (all > 0): decelerate first if
+    moving away, too fast, or unable to stop in time (then come back)."""
+    if not (v > 0 and a > 0 and d > 0):
+        raise ValueError(f"axis limits must be > 0, got v={v}, a={a}, d={d}")
+    segs: list[Segment] = []
+    p, u = p0, v0
+    for _ in range(4):
+        dist = end - p
+        s = 1.0 if dist > 0 else -1.0 if dist < 0 else (1.0 if u < 0 else -1.0)
+        toward = u * s          # speed toward the target (negative: away)
+        if dist == 0.0 and u == 0.0:
+            return segs
+        if toward < 0 or toward * toward / (2 * d) > abs(dist) + 1e-12:
+            seg = Segment(abs(u) / d, p, u, -math.copysign(d, u))
+        elif toward > v * (1 + 1e-9):
+            seg = Segment((toward - v) / d, p, u, -s * d)
+        else:
+            D = abs(dist)
+            vp = min(v, math.sqrt((D + toward * toward / (2 * a)) / (0.5 / a + 0.5 / d)))
+            vp = max(vp, toward)
+            t1 = (vp - toward) / a
+            d1 = (vp * vp - toward * toward) / (2 * a)
+            d3 = vp * vp / (2 * d)
+            t2 = max(0.0, D - d1 - d3) / vp if vp > 0 else 0.0
+            for dur, acc in ((t1, s * a), (t2, 0.0), (vp / d, -s * d)):
+                if dur > 0:
+                    segs.append(Segment(dur, p, u, acc))
+                    p, u = segs[-1].at(dur)
+            segs.append(Segment(0.0, end, 0.0, 0.0))   # exact end point
+            return segs
+        segs.append(seg)
+        p, u = seg.at(seg.dur)
+    raise RuntimeError(f"plan_axis did not converge from {p0}, {v0} to {end}")
+
+
+@dataclass
+class AxisMove:
+    """One axis on its own segments; ``t`` s since the start."""
+
+    segments: list[Segment]
+    t: float = 0.0
+
+    @property
+    def duration(self) -> float:
+        return sum(s.dur for s in self.segments)
+
+    def at(self, t: float) -> tuple[float, float]:
+        for s in self.segments:
+            if t < s.dur:
+                return s.at(max(0.0, t))
+            t -= s.dur
+        last = self.segments[-1]
+        return last.at(last.dur)[0], 0.0
+
+
 @dataclass
 class GantryModel:
     """Four axes moving on synchronised trapezoids; time advances by ``step``.
@@ -85,6 +160,9 @@ class GantryModel:
     position: dict[str, float] = field(default_factory=lambda: dict.fromkeys(AXES, 0.0))
     _profiles: dict[str, AxisProfile] = field(default_factory=dict)
     _t: float = 0.0
+    _axis_moves: dict[str, AxisMove] = field(default_factory=dict)
+    _follow: object = None
+    _followed: dict[str, float] = field(default_factory=dict)
 
     def command(self, target: dict[str, float], speed: float = 1.0) -> float:
         """Start a move to ``target`` (a subset of axes); returns its duration (s)."""
@@ -98,27 +176,89 @@ class GantryModel:
         for p in profiles.values():
             p.plan(total)
         self._profiles, self._t = profiles, 0.0
+        self._axis_moves = {}
         return total
 
     def halt(self) -> None:
         """Stop where the axes are now (an ideal quick stop)."""
         self._profiles = {}
+        self._axis_moves = {}
+
+    # -- one axis on its own (an independent drive) ------------------------------
+    def axis_velocity(self, ax: str) -> float:
+        """Velocity of one axis now (m/s, rad/s)."""
+        if ax in self._followed:
+            return self._followed[ax]
+        if ax in self._axis_moves:
+            m = self._axis_moves[ax]
+            return m.at(m.t)[1]
+        if ax in self._profiles:
+            return self._profiles[ax].at(self._t)[1]
+        return 0.0
+
+    def command_axis(self, ax: str, end: float, v: float, a: float, d: float | None = None
+                     ) -> float:
+        """Move axis ``ax`` alone to ``end`` at up to ``v`` with acceleration ``a``
+        and deceleration ``d`` (default ``a``), from where it is and how fast it
+        moves now; other axes go on. Returns the move's duration (s)."""
+        m = AxisMove(plan_axis(self.position[ax], self.axis_velocity(ax), float(end),
+                               v, a, a if d is None else d))
+        self._profiles.pop(ax, None)
+        self._axis_moves[ax] = m
+        return m.duration
+
+    def stop_axis(self, ax: str, d: float) -> float:
+        """Decelerate axis ``ax`` at ``d`` to rest; returns the time to stand still."""
+        u = self.axis_velocity(ax)
+        self._profiles.pop(ax, None)
+        if u == 0.0:
+            self._axis_moves.pop(ax, None)
+            return 0.0
+        m = AxisMove([Segment(abs(u) / d, self.position[ax], u, -math.copysign(d, u))])
+        self._axis_moves[ax] = m
+        return m.duration
+
+    def axis_moving(self, ax: str) -> bool:
+        if ax in self._followed:
+            return self._followed[ax] != 0.0
+        if ax in self._axis_moves:
+            m = self._axis_moves[ax]
+            return m.t < m.duration
+        return ax in self._profiles and self._t < self._profiles[ax].duration
+
+    def follow(self, source) -> None:
+        """Take axes from ``source()`` -> {axis: (position, velocity)} on every
+        step (axes driven elsewhere, e.g. drives in other processes); None ends it."""
+        self._follow = source
+        self._followed = {}
 
     @property
     def moving(self) -> bool:
-        return any(self._t < p.duration for p in self._profiles.values())
+        return (any(self._t < p.duration for p in self._profiles.values())
+                or any(m.t < m.duration for m in self._axis_moves.values())
+                or any(v != 0.0 for v in self._followed.values()))
 
     def remaining(self) -> float:
         """Seconds until the current move completes (0 when idle)."""
-        return max((p.duration - self._t for p in self._profiles.values()), default=0.0)
+        return max([p.duration - self._t for p in self._profiles.values()]
+                   + [m.duration - m.t for m in self._axis_moves.values()], default=0.0)
 
     def step(self, dt: float) -> None:
         self._t += dt
         for ax, p in self._profiles.items():
             self.position[ax] = p.at(self._t)[0]
-        if not self.moving:
+        if self._profiles and not any(self._t < p.duration for p in self._profiles.values()):
             self._profiles = {}
+        for ax, m in list(self._axis_moves.items()):
+            m.t += dt
+            self.position[ax] = m.at(m.t)[0]
+            if m.t >= m.duration:
+                del self._axis_moves[ax]
+        if self._follow is not None:
+            got = self._follow()
+            self._followed = {ax: float(v) for ax, (_, v) in got.items()}
+            for ax, (p, _) in got.items():
+                self.position[ax] = float(p)
 
     def velocity(self) -> dict[str, float]:
-        return {ax: (self._profiles[ax].at(self._t)[1] if ax in self._profiles else 0.0)
-                for ax in AXES}
+        return {ax: self.axis_velocity(ax) for ax in AXES}

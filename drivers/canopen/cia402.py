@@ -1,6 +1,8 @@
 """CiA 402 (drives and motion control) words: controlword, statusword, states.
 
-The PDO layout both sides use (the EDS defaults, see drivers/eds):
+From CiA 402-2 / IEC 61800-7-201 ("Device control": the state machine,
+controlword 0x6040, statusword 0x6041; "Profile position mode"; "Homing
+mode"). The PDO layout both sides use (the EDS defaults, see drivers/eds):
 RPDO1 = controlword (0x6040, u16) + target position (0x607A, i32);
 TPDO1 = statusword (0x6041, u16) + position actual (0x6064, i32).
 """
@@ -14,9 +16,17 @@ RPDO1_MAP = (0x60400010, 0x607A0020)
 TPDO1_MAP = (0x60410010, 0x60640020)
 DEVICE_PROFILE = 402
 
-# Modes of operation (0x6060)
+# Modes of operation (0x6060) and their bits in 0x6502 "supported drive modes"
 MODE_PROFILE_POSITION = 1
+MODE_PROFILE_VELOCITY = 3
 MODE_HOMING = 6
+MODE_CSP = 8
+MODE_BITS = {1: 0, 2: 1, 3: 2, 4: 3, 6: 5, 7: 6, 8: 7, 9: 8, 10: 9}
+
+# Homing methods (0x6098): 19/20 home switch on the positive side, no index
+# pulse; 35 (obsolete number) and 37: the current position is home
+HOMING_CURRENT_POSITION = (35, 37)
+HOMING_SWITCH = (19, 20)
 
 # Controlword bits and commands
 CW_SWITCH_ON = 1 << 0

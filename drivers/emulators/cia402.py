@@ -1,48 +1,94 @@
-"""CiA 402 servo drives on a python-can bus, moving a world's gantry.
+"""CiA 402 servo drives on a python-can bus, each moving one axis of a world's gantry.
 
-Each axis is a ``canopen.LocalNode`` with the object dictionary of
-``drivers/eds/cia402_axis.eds``. One tick thread (``tick`` s) runs all four
-drives: it batches the set-points that arrived since the last tick into one
-``GantryModel.command`` (so axes commanded together move together), updates
-each drive's statusword and position, sends TPDO1 (event timer = tick) and
-the heartbeat (0x1017 ms). Only in NMT OPERATIONAL are PDOs handled.
+Written from the specifications, not from our driver:
 
-Device-side behaviour, as on real drives:
+- CiA 301 v4.2.0 for the communication (NMT, SDO, PDO communication and
+  mapping parameters, SYNC, heartbeat, EMCY, boot-up): ``drivers.canopen.
+  device.Node301``, whose docstring names the sections.
+- CiA 402-2 / IEC 61800-7-201 for the drive:
+  * "Device control": the state machine (``drivers.canopen.cia402.
+    next_state``) driven by the controlword 0x6040, shown in the
+    statusword 0x6041; fault reset on a rising bit 7; transition 16 (quick
+    stop active -> operation enabled) only for quick-stop option codes 5..8.
+  * "Quick stop option code" 0x605A: 1 = slow down on the slow-down ramp
+    (0x6084) then switch on disabled, 2 = on the quick-stop ramp (0x6085)
+    then switch on disabled, 5 / 6 = the same ramps, staying in quick stop
+    active. Other codes are refused (SDO abort 0x06090030).
+  * "Halt option code" 0x605D: 1 = slow-down ramp, 2 = quick-stop ramp
+    (controlword bit 8); others refused. Clearing halt resumes the
+    interrupted positioning. Target reached (bit 10) = standing still
+    while halted.
+  * "Modes of operation" 0x6060 / display 0x6061 and "supported drive
+    modes" 0x6502 (bit 0 profile position, bit 5 homing): a mode the drive
+    does not support is refused with SDO abort 0x06090030.
+  * "Profile position mode": a rising "new set-point" (bit 4) takes the
+    target 0x607A; bit 6 = relative (to the last target, the positioning
+    option default); bit 5 = change set immediately (the new target
+    replaces the move in progress from the current position and velocity)
+    or, bit 5 = 0, buffered (the drive finishes the move in progress, then
+    starts the next; one set-point is buffered and "set-point
+    acknowledge", bit 12, stays 1 while the buffer is full). Each axis moves
+    on its own trapezoid with its own profile velocity 0x6081,
+    acceleration 0x6083 and deceleration 0x6084 (``GantryModel.
+    command_axis``). Target reached (bit 10) = standing within the
+    position window 0x6067 of the target.
+  * "Homing mode": method 0x6098 started by a rising bit 4; 35 (the old
+    number) and 37 "homing on the current position": no motion, position
+    actual 0x6064 := home offset 0x607C. Methods 19 and 20 (home switch on
+    the positive side, without index pulse): the switch is active for
+    positions >= the switch position (``home_switches``, world metres);
+    19: from an inactive switch search positive at 0x6099:1 "speed during
+    search for switch" until it is active, then negative at 0x6099:2
+    "speed during search for zero" until it falls (from an active switch:
+    only the second leg); 20: from an active switch search negative at
+    0x6099:1 until it falls, then positive at 0x6099:2 until it rises
+    (from an inactive switch: only the second leg); homing acceleration
+    0x609A. The edge's position becomes 0x607C; no edge within
+    ``home_search`` m is a homing error (bit 13). Bits 10/12 as in the
+    standard's table (attained + target reached = done). Before homing the
+    position counts from an arbitrary power-up offset (an incremental
+    encoder).
+  * Fault reaction: decelerate on the quick-stop ramp, then fault.
+- Dead-man: the consumer heartbeat 0x1016:1 (CiA 301) watches the host;
+  a missed heartbeat in operation is EMCY 0x8130 and a fault.
 
-- the 402 state machine (``drivers.canopen.cia402.next_state``), fault
-  reset on a rising controlword bit 7;
-- profile position mode: a rising "new set-point" bit is acknowledged
-  (statusword bit 12) and starts the move; "target reached" (bit 10) when
-  the axis stands within the window; halt (controlword bit 8) stops it;
-- homing mode: the axis runs to its home switch (``home_positions``), then
-  "homing attained"; before homing the position counts from an arbitrary
-  power-up offset (an incremental encoder);
-- dead-man: once the host has been heard, if no RPDO, SYNC or host heartbeat
-  arrives for the consumer time in 0x1016:1 (ms), the drive quick-stops,
-  faults and sends EMCY 0x8130;
-- faults for tests: ``inject_following_error``, ``silence`` (no heartbeat,
-  no TPDO, nothing answered), ``abort_sdo`` (the next SDO accesses of an
-  object are aborted), ``send_garbage`` (short and malformed frames).
+Each drive is its own ``Node301`` with ``drivers/eds/cia402_axis.eds``;
+the drives of one ``Cia402Gantry`` share a tick thread (``tick`` s). The
+drive settings an integrator could change on a real drive are the
+emulator's ``settings`` (``DriveSettings``: factory values of its
+objects, the home switch). Every RPDO and every SDO write to 0x6040 /
+0x607A a drive receives is in ``drive.received`` (``Received`` records
+with monotonic times; ``motion_commands(axis)``).
+
+Faults for tests: ``inject_following_error``, ``silence`` (no frame out,
+nothing answered), ``abort_sdo``, ``send_garbage``, ``reboot`` (a power
+cycle: boot-up, defaults, homing lost).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen import AXIS_EDS, HEARTBEAT, RPDO1, SYNC, TPDO1, cia402
+from drivers.canopen import AXIS_EDS, TPDO1, cia402
 from drivers.canopen.cia402 import (
+    CW_CHANGE_IMMEDIATELY,
     CW_HALT,
     CW_NEW_SET_POINT,
+    CW_RELATIVE,
     FAULT,
+    FAULT_REACTION_ACTIVE,
     OPERATION_ENABLED,
-    PDO,
+    QUICK_STOP_ACTIVE,
+    SWITCH_ON_DISABLED,
 )
+from drivers.canopen.device import ABORT_RANGE, Node301, Received
 from drivers.emulators.backends import AxisBackend
 from drivers.emulators.lifecycle import TickingEmulator
 
@@ -50,107 +96,359 @@ log = logging.getLogger("drivers.emulators.cia402")
 
 DEFAULT_NODES = {"x": 1, "y": 2, "z": 3, "yaw": 4}
 DEFAULT_SCALES = {"x": 1e-5, "y": 1e-5, "z": 1e-5, "yaw": 1e-4}
+SUPPORTED_HOMING = (19, 20, 35, 37)
+MOTION_OBJECTS = frozenset({(0x6040, 0), (0x607A, 0)})
+_ALLOWED = {0x605A: (1, 2, 5, 6), 0x605D: (1, 2), 0x6098: SUPPORTED_HOMING}
 
 
-@dataclass
-class _Drive:
-    axis: str
-    node: canopen.LocalNode
-    scale: float
-    home: float
-    offset: int                       # encoder counts at power-up (unknown until homed)
-    state: str = cia402.SWITCH_ON_DISABLED
-    cw: int = 0
-    mode: int = 0
-    target: int = 0
-    ack: bool = False
-    reached: bool = True
-    homing: bool = False
-    homed: bool = False
-    following_error: bool = False
-    halted: bool = False
-    pending_move: float | None = None
-    pending_halt: bool = False
-    pending_home: bool = False
-    goal: float | None = None         # world target of the move in progress
-    pos_inc: int = 0
-    host_seen: float = 0.0
-    silent: bool = False
-    last_hb: float = 0.0
-    sdo_aborts: dict[int, int] = field(default_factory=dict)
-    inject_fe: bool = False
+@dataclass(frozen=True)
+class DriveSettings:
+    """What a drive's commissioning leaves in it (the objects' factory values).
 
+    ``event_timer`` ms (0x1800:5), ``inhibit`` 100 µs (0x1800:3),
+    ``transmission`` (0x1800:2), ``heartbeat`` ms (0x1017), ``homing_method``
+    (0x6098), ``home_offset`` increments (0x607C), ``quick_stop_option``
+    (0x605A), ``halt_option`` (0x605D); ``home_switch`` world m of the home
+    switch edge (methods 19/20), ``home_search`` m searched before a homing
+    error; ``serial`` (0x1018:4); ``supported_modes`` (0x6502 bits).
+    """
+
+    event_timer: int = 10
+    inhibit: int = 0
+    transmission: int = 255
+    heartbeat: int = 50
+    homing_method: int = 35
+    home_offset: int = 0
+    quick_stop_option: int = 2
+    halt_option: int = 1
+    home_switch: float = 0.0
+    home_search: float = 3.0
+    serial: int = 1
+    supported_modes: int = 0x21
+
+    def with_(self, **kw) -> DriveSettings:
+        return dataclasses.replace(self, **kw)
+
+
+class Cia402Drive(Node301):
+    """One drive: CiA 301 node + the CiA 402 application on ``world.gantry[axis]``."""
+
+    def __init__(self, axis: str, node_id: int, scale: float, world: AxisBackend,
+                 settings: DriveSettings, lock: threading.RLock, power_up_offset: int) -> None:
+        super().__init__(node_id, str(AXIS_EDS), f"drive.{axis}", lock=lock,
+                         logged=MOTION_OBJECTS)
+        self.axis, self.scale, self.world, self.settings = axis, scale, world, settings
+        s = settings
+        for (index, sub), value in {(0x1800, 5): s.event_timer, (0x1800, 3): s.inhibit,
+                                    (0x1800, 2): s.transmission, (0x1017, 0): s.heartbeat,
+                                    (0x6098, 0): s.homing_method, (0x607C, 0): s.home_offset,
+                                    (0x605A, 0): s.quick_stop_option,
+                                    (0x605D, 0): s.halt_option, (0x1018, 4): s.serial,
+                                    (0x6502, 0): s.supported_modes}.items():
+            self.set_default(index, sub, value)
+        self._power_up_offset = power_up_offset
+        self.inject_fe = False
+        self._reset_app()
+
+    # -- application state ----------------------------------------------------------
+    def _reset_app(self) -> None:
+        self.state = SWITCH_ON_DISABLED
+        self.cw = 0
+        self.mode = 0
+        self.zero = self._power_up_offset      # position actual = world / scale + zero
+        self.homed = False
+        self.attained = False
+        self.homing_error = False
+        self.homing: list[tuple[int, int, bool]] | None = None   # legs (dir, speed, until)
+        self.target: int | None = None
+        self.pending: int | None = None
+        self.in_move = False
+        self.ack = False
+        self.halted = False
+        self.qs_option = 0
+        self.following_error = False
+
+    def app_reset(self) -> None:
+        with self.world.lock:
+            self.world.gantry.stop_axis(self.axis, self._dec(0x6085))
+        self._power_up_offset += 104729       # the encoder counts from wherever it is
+        self._reset_app()
+
+    # -- units ------------------------------------------------------------------------
+    def _pos_world(self) -> float:
+        return self.world.gantry.position[self.axis]
+
+    def pos_inc(self) -> int:
+        with self.world.lock:
+            return round(self._pos_world() / self.scale) + self.zero
+
+    def _dec(self, index: int) -> float:
+        return max(1, self.value(index)) * self.scale
+
+    def _standstill(self) -> bool:
+        return not self.world.gantry.axis_moving(self.axis)
+
+    def _go(self, target: int) -> None:
+        g = self.world.gantry
+        g.command_axis(self.axis, (target - self.zero) * self.scale,
+                       max(1, self.value(0x6081)) * self.scale,
+                       max(1, self.value(0x6083)) * self.scale, self._dec(0x6084))
+        self.in_move = True
+
+    def _stop(self, index: int) -> None:
+        self.world.gantry.stop_axis(self.axis, self._dec(index))
+
+    # -- statusword -------------------------------------------------------------------
     @property
     def statusword(self) -> int:
-        sw = cia402.STATUS_OF_STATE[self.state] | cia402.SW_REMOTE
-        if self.state not in (cia402.QUICK_STOP_ACTIVE,):
-            sw |= cia402.SW_QUICK_STOP if self.state != cia402.SWITCH_ON_DISABLED else 0
-        if self.state in (cia402.READY_TO_SWITCH_ON, cia402.SWITCHED_ON, OPERATION_ENABLED,
-                          cia402.QUICK_STOP_ACTIVE):
+        st = self.state
+        sw = cia402.STATUS_OF_STATE[st] | cia402.SW_REMOTE
+        if st not in (QUICK_STOP_ACTIVE, SWITCH_ON_DISABLED, FAULT, FAULT_REACTION_ACTIVE):
+            sw |= cia402.SW_QUICK_STOP
+        if st in (cia402.READY_TO_SWITCH_ON, cia402.SWITCHED_ON, OPERATION_ENABLED,
+                  QUICK_STOP_ACTIVE, FAULT_REACTION_ACTIVE):
             sw |= cia402.SW_VOLTAGE_ENABLED
-        if self.reached:
-            sw |= cia402.SW_TARGET_REACHED
+        with self.world.lock:
+            still = self._standstill()
         if self.mode == cia402.MODE_HOMING:
-            if self.homed and not self.homing:
+            if self.homing is None and still:
+                sw |= cia402.SW_TARGET_REACHED
+            if self.attained:
                 sw |= cia402.SW_HOMING_ATTAINED
-        elif self.ack:
-            sw |= cia402.SW_SET_POINT_ACK
-        if self.following_error:
-            sw |= cia402.SW_FOLLOWING_ERROR
+            if self.homing_error:
+                sw |= cia402.SW_HOMING_ERROR
+        else:
+            if (self.halted and still) or (not self.in_move and self.pending is None):
+                sw |= cia402.SW_TARGET_REACHED
+            if self.ack:
+                sw |= cia402.SW_SET_POINT_ACK
+            if self.following_error:
+                sw |= cia402.SW_FOLLOWING_ERROR
         return sw
 
-    def od_int(self, index: int, sub: int = 0) -> int:
-        """A stored object value (as written by SDO, else the EDS default)."""
-        obj = self.node.object_dictionary[index]
-        if sub or not isinstance(obj, canopen.objectdictionary.ODVariable):
-            obj = obj[sub]
-        raw = self.node.data_store.get(index, {}).get(sub)
-        return int(obj.decode_raw(raw) if raw is not None else obj.default)
+    # -- object access ------------------------------------------------------------------
+    def app_read(self, index: int, sub: int) -> int | None:
+        if index == 0x6041:
+            return self.statusword
+        if index == 0x6064:
+            return self.pos_inc()
+        if index == 0x6061:
+            return self.mode
+        return None
+
+    def app_write(self, index: int, sub: int, value: int) -> None:
+        if index == 0x6060:
+            if value <= 0 or not (self.value(0x6502) >> cia402.MODE_BITS.get(value, 31)) & 1:
+                raise SdoAbortedError(ABORT_RANGE)
+            with self.world.lock:
+                if self.mode != value:
+                    self.homing = None
+                    self.mode = value
+        elif value not in _ALLOWED.get(index, (value,)):
+            raise SdoAbortedError(ABORT_RANGE)
+        elif index == 0x6040:
+            with self.world.lock:
+                self._controlword(value)
+
+    # -- device control ------------------------------------------------------------------
+    def _controlword(self, cw: int) -> None:
+        prev, self.cw = self.cw, cw
+        old = self.state
+        new = cia402.next_state(old, cw, prev)
+        if (old == QUICK_STOP_ACTIVE and new == QUICK_STOP_ACTIVE and cw & 0x0F == 0x0F
+                and cw & cia402.CW_QUICK_STOP and self.qs_option in (5, 6)
+                and self._standstill()):
+            new = OPERATION_ENABLED                                    # transition 16
+        if new != old:
+            if old == FAULT:
+                self.following_error = False
+                self.store(0x603F, 0, 0)
+                self.emcy(0x0000, 0x00)
+            if old == OPERATION_ENABLED and new == QUICK_STOP_ACTIVE:
+                self.qs_option = self.value(0x605A)
+                self._stop(0x6084 if self.qs_option in (1, 5) else 0x6085)
+                self._abort_motion()
+            elif old in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+                self._stop(0x6084)                       # disable operation: slow down
+                self._abort_motion()
+            self.state = new
+        if self.state != OPERATION_ENABLED:
+            return
+        rising = cw & CW_NEW_SET_POINT and not prev & CW_NEW_SET_POINT
+        if cw & CW_HALT and not prev & CW_HALT:
+            self.halted = True
+            self._stop(0x6084 if self.value(0x605D) == 1 else 0x6085)
+            if self.homing is not None:
+                self.homing = None                       # homing interrupted
+        elif prev & CW_HALT and not cw & CW_HALT:
+            self.halted = False
+            if self.mode == cia402.MODE_PROFILE_POSITION and self.in_move:
+                self._go(self.target)                    # resume the positioning
+        if self.mode == cia402.MODE_PROFILE_POSITION:
+            if rising:
+                self._set_point(cw)
+            elif not cw & CW_NEW_SET_POINT and self.pending is None:
+                self.ack = False
+        elif self.mode == cia402.MODE_HOMING and rising and not cw & CW_HALT:
+            self._start_homing()
+
+    def _abort_motion(self) -> None:
+        self.in_move, self.pending, self.homing, self.ack = False, None, None, False
+
+    def _set_point(self, cw: int) -> None:
+        t = self.value(0x607A)
+        if cw & CW_RELATIVE:
+            t += self.target if self.target is not None else self.pos_inc()
+        if cw & CW_CHANGE_IMMEDIATELY or not self.in_move:
+            self.target, self.pending, self.ack = t, None, True
+            if self.halted:
+                self.in_move = True                      # starts when halt is released
+            else:
+                self._go(t)
+        elif self.pending is None:
+            self.pending, self.ack = t, True             # buffered behind the move
+        # else: the buffer is full; the set-point is not taken (ack stays 1)
+
+    def _start_homing(self) -> None:
+        self.attained = self.homing_error = False
+        self.homed = False
+        method = self.value(0x6098)
+        if method in cia402.HOMING_CURRENT_POSITION:
+            self.zero = self.value(0x607C) - round(self._pos_world() / self.scale)
+            self._homed()
+            return
+        fast, slow = self.value(0x6099, 1), self.value(0x6099, 2)
+        active = self._pos_world() >= self.settings.home_switch
+        if method == 19:
+            legs = [(-1, slow, False)] if active else [(+1, fast, True), (-1, slow, False)]
+        else:
+            legs = [(-1, fast, False), (+1, slow, True)] if active else [(+1, slow, True)]
+        self.homing = legs
+        self._leg()
+
+    def _leg(self) -> None:
+        assert self.homing
+        direction, speed, _ = self.homing[0]
+        acc = max(1, self.value(0x609A)) * self.scale
+        self.world.gantry.command_axis(self.axis, self._pos_world() + direction *
+                                       self.settings.home_search,
+                                       max(1, speed) * self.scale, acc, acc)
+
+    def _homed(self) -> None:
+        self.homing, self.homed, self.attained = None, True, True
+        self.target, self.in_move, self.pending = None, False, None
+
+    def _homing_step(self) -> None:
+        assert self.homing is not None
+        _, _, until_active = self.homing[0]
+        pos = self._pos_world()
+        if (pos >= self.settings.home_switch) == until_active:
+            self.homing.pop(0)
+            if self.homing:
+                self._leg()
+            else:                                         # the edge: home position
+                self.zero = self.value(0x607C) - round(pos / self.scale)
+                acc = max(1, self.value(0x609A)) * self.scale
+                self.world.gantry.stop_axis(self.axis, acc)
+                self._homed()
+        elif self._standstill():
+            log.warning("%s: homing found no switch edge within %.2f m", self.name,
+                        self.settings.home_search)
+            self.homing, self.homing_error = None, True
+
+    def fault(self, code: int) -> None:
+        """The fault reaction: quick-stop ramp, EMCY ``code``, then fault."""
+        with self.world.lock:
+            if self.state in (FAULT, FAULT_REACTION_ACTIVE):
+                return
+            self.state = FAULT_REACTION_ACTIVE
+            self._stop(0x6085)
+            self._abort_motion()
+        self.store(0x603F, 0, code)
+        self.emcy(code)
+
+    def on_heartbeat_lost(self, node_id: int, silent: float) -> None:
+        if self.state in (OPERATION_ENABLED, QUICK_STOP_ACTIVE):
+            log.warning("%s: host 0x%02X silent for %.0f ms: fault", self.name, node_id,
+                        silent * 1e3)
+            self.fault(0x8130)
+
+    def app_tick(self, now: float) -> None:
+        if self.inject_fe and self.state == OPERATION_ENABLED:
+            self.inject_fe, self.following_error = False, True
+            self.fault(0x8611)
+        with self.world.lock:
+            still = self._standstill()
+            if self.state == FAULT_REACTION_ACTIVE and still:
+                self.state = FAULT
+            if self.state == QUICK_STOP_ACTIVE and still and self.qs_option in (1, 2):
+                self.state = SWITCH_ON_DISABLED                          # transition 12
+            if self.state != OPERATION_ENABLED:
+                return
+            if self.homing is not None:
+                self._homing_step()
+            elif self.in_move and still and not self.halted:
+                window = self.value(0x6067)
+                if self.target is not None and abs(self.pos_inc() - self.target) <= window:
+                    self.in_move = False
+                    if self.pending is not None:
+                        self.target, self.pending = self.pending, None
+                        self._go(self.target)
+                        self.ack = bool(self.cw & CW_NEW_SET_POINT)
+                else:
+                    self.in_move = False
 
 
 class Cia402Gantry(TickingEmulator):
-    """Four CiA 402 drives on ``interface``/``channel``, moving ``world.gantry``."""
+    """CiA 402 drives on ``interface``/``channel`` (one per axis in ``nodes``),
+    moving ``world.gantry``; ``settings``: one DriveSettings for all or per axis."""
 
     def __init__(self, world: AxisBackend, channel: str, interface: str = "virtual",
                  nodes: dict[str, int] | None = None, scales: dict[str, float] | None = None,
-                 home_positions: dict[str, float] | None = None, host_node_id: int = 0x7F,
-                 tick: float = 0.01, window: float = 2e-5, **bus_kwargs) -> None:
+                 home_positions: dict[str, float] | None = None,
+                 settings: DriveSettings | dict[str, DriveSettings] | None = None,
+                 tick: float = 0.005, on_tick=None, **bus_kwargs) -> None:
         self.world, self.channel, self.interface = world, channel, interface
         self.nodes = dict(nodes or DEFAULT_NODES)
         self.scales = {ax: (scales or DEFAULT_SCALES)[ax] for ax in self.nodes}
-        self.home_positions = {ax: 0.0 for ax in self.nodes} | dict(home_positions or {})
-        self.host_node_id, self.tick, self.window = host_node_id, tick, window
-        self.bus_kwargs = bus_kwargs
+        base = settings if isinstance(settings, DriveSettings) else DriveSettings()
+        per = settings if isinstance(settings, dict) else {}
+        switches = dict(home_positions or {})
+        self.settings = {}
+        for ax in self.nodes:
+            s = per.get(ax, base)
+            if ax in switches and ax not in per:
+                s = s.with_(home_switch=switches[ax])
+            self.settings[ax] = s
+        self.tick, self.on_tick, self.bus_kwargs = tick, on_tick, bus_kwargs
         self.network: canopen.Network | None = None
-        self.drives: dict[str, _Drive] = {}
+        self.drives: dict[str, Cia402Drive] = {}
         self._mutex = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    # -- life cycle ----------------------------------------------------------
     def start(self) -> None:
         self.network = canopen.Network()
         self.network.connect(interface=self.interface, channel=self.channel, **self.bus_kwargs)
         for k, (ax, nid) in enumerate(self.nodes.items()):
-            node = canopen.LocalNode(nid, str(AXIS_EDS))
-            self.network.add_node(node)
-            node._write_callbacks.remove(node.nmt.on_write)   # heartbeat sent by the tick
-            d = _Drive(ax, node, self.scales[ax], self.home_positions[ax],
-                       offset=7919 * (k + 1))
+            d = Cia402Drive(ax, nid, self.scales[ax], self.world, self.settings[ax],
+                            self._mutex, power_up_offset=7919 * (k + 1))
+            d.attach(self.network)
             self.drives[ax] = d
-            self.network.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
-            self.network.subscribe(node.sdo.rx_cobid, self._sdo_server(d))
-            node.add_read_callback(self._reader(d))
-            node.add_write_callback(self._writer(d))
-            self.network.subscribe(RPDO1 + nid, self._rpdo(d))
-            self.network.subscribe(SYNC, self._host_alive(d))
-            self.network.subscribe(HEARTBEAT + self.host_node_id, self._host_alive(d))
-            node.nmt.state = "PRE-OPERATIONAL"
-            node.nmt.stop_heartbeat()          # the tick sends it (and can fall silent)
-            self.network.send_message(HEARTBEAT + nid, bytes([0]))   # boot-up
+        for d in self.drives.values():
+            d.boot()
         self._start_ticking("cia402-emulator")
 
-    # -- faults ----------------------------------------------------------------
+    def stop(self) -> None:
+        super().stop()
+
+    # -- for tests --------------------------------------------------------------------
+    def motion_commands(self, axis: str) -> list[Received]:
+        """Every RPDO object and SDO write to 0x6040/0x607A the drive received."""
+        with self._mutex:
+            return [r for r in self.drives[axis].received if (r.index, r.sub) in
+                    MOTION_OBJECTS]
+
     def inject_following_error(self, axis: str) -> None:
         with self._mutex:
             self.drives[axis].inject_fe = True
@@ -163,6 +461,10 @@ class Cia402Gantry(TickingEmulator):
         with self._mutex:
             self.drives[axis].sdo_aborts[index] = times
 
+    def reboot(self, axis: str) -> None:
+        """A power cycle of one drive: boot-up, every object at its default."""
+        self.drives[axis].reset_node()
+
     def send_garbage(self, axis: str) -> None:
         """A short TPDO, a short EMCY and a frame on an unused COB-ID."""
         nid = self.nodes[axis]
@@ -171,166 +473,19 @@ class Cia402Gantry(TickingEmulator):
         self.network.send_message(0x080 + nid, b"\x11")
         self.network.send_message(0x6FF, b"\xde\xad\xbe\xef")
 
-    # -- SDO and PDO callbacks (notifier thread) -------------------------------
-    def _sdo_server(self, d: _Drive):
-        def on_request(can_id: int, data: bytes, timestamp: float) -> None:
-            if not d.silent:            # a silent node answers nothing
-                d.node.sdo.on_request(can_id, data, timestamp)
-        return on_request
-
-    def _maybe_abort(self, d: _Drive, index: int) -> None:
-        n = d.sdo_aborts.get(index, 0)
-        if n > 0:
-            d.sdo_aborts[index] = n - 1
-            raise SdoAbortedError(0x08000020)
-
-    def _reader(self, d: _Drive):
-        def read(index: int, subindex: int, od, **_):
-            with self._mutex:
-                self._maybe_abort(d, index)
-                if index == 0x6041:
-                    return d.statusword
-                if index == 0x6064:
-                    return d.pos_inc
-                if index == 0x6061:
-                    return d.mode
-            return None
-        return read
-
-    def _writer(self, d: _Drive):
-        def write(index: int, subindex: int, od, data: bytes, **_):
-            with self._mutex:
-                self._maybe_abort(d, index)
-                value = od.decode_raw(data)
-                if index == 0x6060:
-                    d.mode = int(value)
-                elif index == 0x607A:
-                    d.target = int(value)
-                elif index == 0x6040:
-                    self._controlword(d, int(value))
-        return write
-
-    def _rpdo(self, d: _Drive):
-        def on_rpdo(can_id: int, data: bytes, timestamp: float) -> None:
-            if len(data) != PDO.size:
-                log.warning("%s: RPDO of %d bytes ignored", d.axis, len(data))
-                return
-            with self._mutex:
-                d.host_seen = time.monotonic()
-                if d.node.nmt.state != "OPERATIONAL" or d.silent:
-                    return
-                cw, d.target = PDO.unpack(bytes(data))
-                self._controlword(d, cw)
-        return on_rpdo
-
-    def _host_alive(self, d: _Drive):
-        def alive(can_id: int, data: bytes, timestamp: float) -> None:
-            d.host_seen = time.monotonic()
-        return alive
-
-    def _controlword(self, d: _Drive, cw: int) -> None:
-        prev, d.cw = d.cw, cw
-        new = cia402.next_state(d.state, cw, prev)
-        if new != d.state:
-            if d.state == FAULT:
-                d.following_error = False
-                d.node.emcy.reset()
-            if d.state == OPERATION_ENABLED:
-                d.pending_halt = True           # leaving operation: stop the axis
-            d.state = new
-        if d.state != OPERATION_ENABLED:
-            return
-        rising = cw & CW_NEW_SET_POINT and not prev & CW_NEW_SET_POINT
-        if cw & CW_HALT and not prev & CW_HALT:
-            d.pending_halt, d.pending_move, d.halted = True, None, True
-        if d.mode == cia402.MODE_PROFILE_POSITION:
-            if rising and not cw & CW_HALT:
-                d.ack, d.reached, d.halted = True, False, False
-                d.pending_move = (d.target - (0 if d.homed else d.offset)) * d.scale
-            elif not cw & CW_NEW_SET_POINT:
-                d.ack = False
-        elif d.mode == cia402.MODE_HOMING and rising:
-            d.pending_home, d.homing, d.homed, d.reached = True, True, False, False
-
-    # -- the tick ----------------------------------------------------------------
+    # -- the tick -------------------------------------------------------------------------
     def _run(self) -> None:
         nxt = time.monotonic()
         while not self._stop.is_set():
             nxt += self.tick
-            try:
-                self._step()
-            except Exception:   # an emulator keeps running, as a drive would
-                log.exception("cia402 emulator tick failed")
+            now = time.monotonic()
+            for d in self.drives.values():
+                try:
+                    d.tick(now)
+                except Exception:   # a drive keeps running
+                    log.exception("%s: tick failed", d.name)
+            if self.on_tick is not None:
+                self.on_tick()
             time.sleep(max(0.0, nxt - time.monotonic()))
-
-    def _step(self) -> None:
-        now = time.monotonic()
-        with self._mutex, self.world.lock:
-            g = self.world.gantry
-            moves: dict[str, float] = {}
-            halts = False
-            speed = 1e-9
-            for d in self.drives.values():
-                self._deadman(d, now)
-                if d.inject_fe and d.state == OPERATION_ENABLED:
-                    d.inject_fe, d.following_error = False, True
-                    self._fault(d, 0x8611)
-                if d.pending_halt:
-                    d.pending_halt, d.goal, halts = False, None, True
-                    d.homing = False if not d.homed else d.homing
-                if d.pending_home:
-                    d.pending_home = False
-                    d.pending_move = d.home
-                if d.pending_move is not None:
-                    moves[d.axis] = d.pending_move
-                    d.goal, d.pending_move = moves[d.axis], None
-                    vmax = g.limits[d.axis][0]
-                    speed = max(speed, d.od_int(0x6081) * d.scale / vmax)
-            if halts or moves:
-                active = {d.axis: d.goal for d in self.drives.values()
-                          if d.goal is not None and d.axis not in moves and g.moving}
-                g.halt()
-                targets = active | moves
-                if targets:
-                    g.command(targets, min(1.0, max(speed, 0.01)) if moves else 1.0)
-            for d in self.drives.values():
-                pos = g.position[d.axis]
-                at_goal = d.goal is None or abs(pos - d.goal) <= self.window
-                idle = not g.moving
-                if d.goal is not None and idle and at_goal:
-                    d.goal = None
-                    if d.homing:
-                        d.homing, d.homed = False, True
-                if d.goal is None and not d.reached and (idle or d.halted):
-                    d.reached = True
-                d.pos_inc = round(pos / d.scale) + (0 if d.homed else d.offset)
-        self._transmit(now)
-
-    def _deadman(self, d: _Drive, now: float) -> None:
-        ms = d.od_int(0x1016, 1) & 0xFFFF
-        if ms and d.host_seen and d.state == OPERATION_ENABLED and now - d.host_seen > ms / 1e3:
-            log.warning("%s: host silent for %.0f ms: quick stop", d.axis,
-                        (now - d.host_seen) * 1e3)
-            self._fault(d, 0x8130)
-
-    def _fault(self, d: _Drive, code: int) -> None:
-        d.state, d.pending_halt, d.ack = FAULT, True, False
-        d.node.data_store.setdefault(0x603F, {})[0] = code.to_bytes(2, "little")
-        d.node.emcy.send(code, register=0x01)
-
-    def _transmit(self, now: float) -> None:
-        net = self.network
-        if net is None:
-            return
-        for d in self.drives.values():
-            if d.silent:
-                continue
-            nid = self.nodes[d.axis]
-            if d.node.nmt.state == "OPERATIONAL":
-                net.send_message(TPDO1 + nid, PDO.pack(d.statusword, d.pos_inc))
-            period = d.od_int(0x1017) / 1e3
-            if period and now - d.last_hb >= period:
-                d.last_hb = now
-                code = {"OPERATIONAL": 5, "PRE-OPERATIONAL": 127, "STOPPED": 4}.get(
-                    d.node.nmt.state, 127)
-                net.send_message(HEARTBEAT + nid, bytes([code]))
+            if nxt < time.monotonic() - 10 * self.tick:
+                nxt = time.monotonic()

@@ -273,6 +273,7 @@ class Cia402Drive(Node301):
                 self._abort_motion()
             self.state = new
         if self.state != OPERATION_ENABLED:
+            self.halted = bool(cw & CW_HALT)
             return
         rising = cw & CW_NEW_SET_POINT and not prev & CW_NEW_SET_POINT
         if cw & CW_HALT and not prev & CW_HALT:

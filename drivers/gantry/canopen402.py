@@ -1,25 +1,48 @@
 """Gantry of four CiA 402 servo drives over CANopen (canopen 2.4 on python-can).
 
 Connection (``connect``), per axis: NMT pre-operational; SDO checks of the
-device type (402) and of the PDO mapping (the EDS defaults: RPDO1 =
-controlword + target position, TPDO1 = statusword + position actual; a
-drive mapped otherwise is refused); read the heartbeat producer time
-(0x1017); write the host heartbeat consumer time (0x1016:1, the drive's
-dead-man), profile velocity/acceleration and mode 1 (profile position);
-NMT start; the 402 state machine to "operation enabled" (fault reset
-first). The host then sends its own heartbeat every ``host_heartbeat`` s
-from the event loop, so a stalled loop trips the drives' dead-man.
+device type (402) and of the supported drive modes 0x6502 (profile
+position and homing); the PDOs it relies on, RPDO1 = controlword +
+target position and TPDO1 = statusword + position actual, event-driven
+(transmission type 254/255): with ``pdo="configure"`` (default) it writes
+their communication and mapping parameters (CiA 301's procedure: PDO
+invalid, mapping cleared, entries, count, PDO valid; the TPDO's inhibit
+time and event timer when given), with ``pdo="verify"`` it only reads them
+and refuses a drive set otherwise (``DeviceRefused`` naming the axis, the
+object and the value); heartbeat producer 0x1017 and the host heartbeat
+consumer 0x1016:1 (the drive's dead-man); the halt option code 0x605D
+(``halt_option``, default 2: a stop ends on the drive's quick-stop ramp
+0x6085, not on the move's own deceleration); homing method 0x6098, home
+offset 0x607C, homing speeds 0x6099 and acceleration 0x609A when the axis
+config gives them; NMT start; the 402 state machine to "operation
+enabled" (fault reset first). The host sends its own heartbeat every
+``host_heartbeat`` s from the event loop, so a stalled loop trips the
+drives' dead-man.
+
+Status: a TPDO on change is enough. After each command the driver reads
+the statusword by SDO (the answer is later than the command), and any TPDO
+received after that answer counts; while waiting, a status older than
+``status_poll`` s is read again by SDO. Nothing needs a TPDO every 10 ms.
+
+Moves: one straight line in (x, y, z, yaw): each axis's profile velocity,
+acceleration and deceleration (0x6081/0x6083/0x6084) are its distance
+times a common factor, the largest that keeps every axis within its
+limits, so every drive's own trapezoid has the same shape and the axes
+arrive together.
 
 Blocking canopen calls (SDO) run in a one-thread executor, never on the
-event loop; TPDO, EMCY and heartbeat frames arrive on canopen's notifier
-thread and are handed to the loop with ``call_soon_threadsafe``.
+event loop; TPDO, EMCY, heartbeat and SDO-response frames arrive on
+canopen's notifier thread and are handed to the loop with
+``call_soon_threadsafe``.
 
 Faults: a node whose heartbeat stops for ``min(3 x period, lost_max)`` is
 ``DeviceLost("gantry.<axis>")``; an EMCY or a fault statusword is
-``DeviceFault("gantry.<axis>", "EMCY 0x8611 following error")``. A fault
-ends the move in progress and every later command until ``reset()``; the
-gantry never re-enables itself. Units: the drives count increments,
-``scale`` metres (yaw: radians) per increment.
+``DeviceFault("gantry.<axis>", "EMCY 0x8611 following error")``; a boot-up
+message from a configured drive (it restarted: NMT reset or power cycle)
+is ``DeviceFault`` and clears ``homed``. A fault ends the move in progress
+and every later command until ``reset()``; the gantry never re-enables
+itself. Units: the drives count increments, ``scale`` metres (yaw:
+radians) per increment.
 """
 
 from __future__ import annotations
@@ -29,7 +52,7 @@ import contextlib
 import logging
 import struct
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -46,20 +69,40 @@ from drivers.link import Backoff
 
 log = logging.getLogger("drivers.gantry.canopen402")
 AXES = ("x", "y", "z", "yaw")
+BOOTUP = 0x00
+NMT_OPERATIONAL = 0x05
+_HOMED = cia402.SW_HOMING_ATTAINED | cia402.SW_TARGET_REACHED
+_TRANSIENT_ABORTS = (0x08000020, 0x08000021)
+PDO_MODES = ("configure", "verify")
 
 
 @dataclass(frozen=True)
 class AxisConfig:
-    """One drive: CANopen node id and SI units per increment."""
+    """One drive: CANopen node id, SI units per increment, and its homing.
+
+    ``homing_method`` (0x6098) and ``home_offset`` (m or rad, written to
+    0x607C) are written at connect when given (None: the drive's own);
+    ``homing_speeds`` = (search for switch, search for zero) m/s (0x6099)
+    and ``homing_acceleration`` m/s^2 (0x609A) with them.
+    """
 
     node_id: int
     scale: float
+    homing_method: int | None = None
+    home_offset: float | None = None
+    homing_speeds: tuple[float, float] = (0.05, 0.005)
+    homing_acceleration: float = 0.5
 
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 127:
             raise ValueError(f"node_id must be 1..127, got {self.node_id}")
         if not self.scale > 0:
             raise ValueError(f"scale must be > 0 units/increment, got {self.scale}")
+        object.__setattr__(self, "homing_speeds", tuple(float(v) for v in self.homing_speeds))
+        if len(self.homing_speeds) != 2 or not all(v > 0 for v in self.homing_speeds):
+            raise ValueError(f"homing_speeds must be two speeds > 0, got {self.homing_speeds}")
+        if not self.homing_acceleration > 0:
+            raise ValueError(f"homing_acceleration must be > 0, got {self.homing_acceleration}")
 
 
 DEFAULT_AXES = {"x": AxisConfig(1, 1e-5), "y": AxisConfig(2, 1e-5), "z": AxisConfig(3, 1e-5),
@@ -75,23 +118,28 @@ class _Axis:
         self.pos = 0
         self.cw = 0
         self.target = 0
-        self.seen = 0               # TPDOs since the last command
+        self.status_seq = 0           # frame sequence number behind sw
+        self.status_at = 0.0          # monotonic time of the last status
+        self.sdo_seq = 0              # sequence number of the last SDO response
+        self.confirm_seq: int | None = None   # the SDO answer after the last command
+        self.hb_period = 0.05
+        self.last_hb = 0.0
+        self.nmt: int | None = None
+        self.configured = False
+        self.enabled = False
+        self.profile: tuple[int, int, int] | None = None
+        self.identity: tuple[int, int, int] = (0, 0, 0)
 
     @property
     def fresh(self) -> bool:
-        """A status the drive made after our last command: the first TPDO after a
-        command may have been sent before the drive read it, the second cannot
-        (TPDOs come every event-timer period, RPDOs are read within one)."""
-        return self.seen >= 2
-        self.hb_period = 0.05
-        self.last_hb = 0.0
-        self.nmt = 0
+        """The status is later than the drive's reading of our last command."""
+        return self.confirm_seq is not None and self.status_seq >= self.confirm_seq
 
 
 class Canopen402Gantry(Gantry):
     """Four drives on one CAN bus; bus settings follow python-can's names
     (``interface``, ``channel``, ``bitrate``, more in ``bus_options``).
-    ``axes``: axis -> AxisConfig or {"node_id": .., "scale": ..}."""
+    ``axes``: axis -> AxisConfig or a mapping of its fields."""
 
     def __init__(self, axes: dict[str, AxisConfig] | None = None, interface: str = "socketcan",
                  channel: str = "can0", bitrate: int | None = 500_000,
@@ -99,7 +147,9 @@ class Canopen402Gantry(Gantry):
                  host_node_id: int = 0x7F,
                  sdo_timeout: float = 0.3, sdo_retries: int = 2, lost_max: float = 0.15,
                  host_heartbeat: float = 0.05, deadman: float = 0.2,
-                 drive_heartbeat: float | None = None,
+                 drive_heartbeat: float | None = None, pdo: str = "configure",
+                 tpdo_event_timer: float | None = None, tpdo_inhibit: float | None = None,
+                 status_poll: float = 0.25, halt_option: int | None = 2,
                  home_order: tuple[tuple[str, ...], ...] = (("z",), ("x", "y", "yaw")),
                  name: str = "gantry", eds: str | None = None,
                  bus_options: dict | None = None) -> None:
@@ -107,6 +157,11 @@ class Canopen402Gantry(Gantry):
                 for ax, cfg in (axes or DEFAULT_AXES).items()}
         if set(axes) != set(AXES):
             raise ValueError(f"axes must be exactly {AXES}, got {tuple(axes)}")
+        if pdo not in PDO_MODES:
+            raise ValueError(f"pdo must be one of {PDO_MODES}, got {pdo!r}")
+        for what, v in (("tpdo_event_timer", tpdo_event_timer), ("tpdo_inhibit", tpdo_inhibit)):
+            if v is not None and not 0 <= v <= 6.5:
+                raise ValueError(f"{what} must be in [0, 6.5] s or None, got {v}")
         self.name = name
         self.axes = {ax: _Axis(ax, cfg) for ax, cfg in axes.items()}
         for a in self.axes.values():
@@ -120,34 +175,35 @@ class Canopen402Gantry(Gantry):
         self.sdo_timeout, self.sdo_retries = sdo_timeout, sdo_retries
         self.lost_max, self.host_heartbeat, self.deadman = lost_max, host_heartbeat, deadman
         self.drive_heartbeat = drive_heartbeat  # s; None: keep the drive's 0x1017
+        self.pdo, self.tpdo_event_timer, self.tpdo_inhibit = pdo, tpdo_event_timer, tpdo_inhibit
+        self.status_poll = status_poll
+        self.halt_option = halt_option  # 0x605D written at connect; None: the drive's
         self.home_order = home_order
         self.eds = eds or str(AXIS_EDS)
         self.network: canopen.Network | None = None
         self.bad_frames = 0
+        self._seq = 0                  # frames seen, counted on the notifier thread
         self._exec = ThreadPoolExecutor(1, thread_name_prefix="canopen-sdo")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._changes = Changes()
         self._fault: DeviceError | None = None
         self._state, self._detail = HealthState.OFFLINE, "not connected"
         self._homed = False
-        self._speed: float | None = None
         self._tasks: list[asyncio.Task] = []
         self._backoff = Backoff(first=0.1, cap=2.0)
 
-    # -- helpers -----------------------------------------------------------------
-    def _limit(self, ax: str) -> tuple[float, float]:
-        L = self.limits
-        return {"x": (L.v_xy, L.a_xy), "y": (L.v_xy, L.a_xy), "z": (L.v_z, L.a_z),
-                "yaw": (L.v_yaw, L.a_yaw)}[ax]
-
+    # -- SDO ---------------------------------------------------------------------
     async def _sdo(self, a: _Axis, what: str, fn: Callable[[], object]) -> object:
-        """Run one blocking SDO access off the loop, retrying aborts and timeouts."""
+        """Run one blocking SDO access off the loop, retrying transient aborts
+        and timeouts; an abort that refuses the value is DeviceRefused at once."""
         assert self._loop is not None
         err: Exception | None = None
         for attempt in range(self.sdo_retries + 1):
             try:
                 return await self._loop.run_in_executor(self._exec, fn)
             except SdoAbortedError as e:
+                if e.code not in _TRANSIENT_ABORTS:
+                    raise DeviceRefused(a.device, f"SDO {what} refused: {e}") from e
                 err = e
                 log.warning("%s: SDO %s aborted (%s), attempt %d", a.device, what, e, attempt + 1)
             except SdoCommunicationError as e:
@@ -157,30 +213,52 @@ class Canopen402Gantry(Gantry):
             raise DeviceFault(a.device, f"SDO {what} aborted: {err}")
         raise DeviceLost(a.device, f"SDO {what}: no answer ({err})")
 
-    async def _read(self, a: _Axis, index: int, sub: int = 0) -> int:
+    @staticmethod
+    def _var(a: _Axis, index: int, sub: int):
         assert a.node is not None
-        var = a.node.sdo[index] if sub == 0 else a.node.sdo[index][sub]
+        obj = a.node.sdo[index]
+        return obj if isinstance(obj, canopen.sdo.SdoVariable) else obj[sub]
+
+    async def _read(self, a: _Axis, index: int, sub: int = 0) -> int:
+        var = self._var(a, index, sub)
         return int(await self._sdo(a, f"read 0x{index:04X}:{sub}", lambda: var.raw))
 
     async def _write(self, a: _Axis, index: int, value: int, sub: int = 0) -> None:
-        assert a.node is not None
-        var = a.node.sdo[index] if sub == 0 else a.node.sdo[index][sub]
+        var = self._var(a, index, sub)
 
         def put() -> None:
             var.raw = value
         await self._sdo(a, f"write 0x{index:04X}:{sub}={value}", put)
 
-    def _send(self, a: _Axis, cw: int, target: int | None = None) -> None:
+    async def _confirm(self, a: _Axis) -> None:
+        """Read the statusword by SDO: from then on the status is fresh."""
+        sw = await self._read(a, 0x6041)
+        seq = a.sdo_seq
+        if a.status_seq < seq:
+            a.sw, a.status_seq, a.status_at = sw, seq, time.monotonic()
+        a.confirm_seq = seq
+        self._wake()
+
+    # -- RPDO out -------------------------------------------------------------------
+    def _send(self, a: _Axis, cw: int, target: int | None = None, stale: bool = True) -> None:
+        """Send RPDO1; ``stale``: the status no longer counts until confirmed."""
         if self.network is None:
             raise DeviceLost(self.name, "not connected")
         a.cw = cw
         if target is not None:
             a.target = target
-        a.seen = 0
+        if stale:
+            a.confirm_seq = None
         try:
             self.network.send_message(RPDO1 + a.cfg.node_id, PDO.pack(cw, a.target))
         except Exception as e:   # python-can raises CanError/OSError
             raise DeviceLost(a.device, f"cannot send RPDO: {e}") from e
+
+    def _guard(self, stops: int, what: str) -> None:
+        """Nothing more reaches the drives once stop() was called."""
+        if self.stop_count != stops:
+            raise DeviceError(self.name, f"{what}: stopped by stop()")
+        self.latch.check(what)
 
     def _wake(self) -> None:
         self._changes.wake()
@@ -197,19 +275,43 @@ class Canopen402Gantry(Gantry):
             raise type(self._fault)(self._fault.device, self._fault.message)
 
     async def _wait(self, pred: Callable[[], bool], timeout: float, what: str,
-                    device: str | None = None, stops: int | None = None) -> None:
+                    device: str | None = None, stops: int | None = None,
+                    poll: Iterable[_Axis] = ()) -> None:
+        """Until ``pred()``; statuses of ``poll`` axes older than ``status_poll``
+        s are read again by SDO (a drive that sends TPDOs only on change)."""
+        assert self._loop is not None
+        poll = list(poll)
+        device = device or self.name
+
         def check() -> None:
             self._check()
             if stops is not None and self.stop_count != stops:
                 raise DeviceError(self.name, f"{what}: stopped by stop()")
 
-        await self._changes.until(pred, timeout, device=device or self.name, what=what,
-                                  check=check)
+        deadline = self._loop.time() + timeout
+        while True:
+            left = deadline - self._loop.time()
+            step = min(left, self.status_poll) if poll else left
+            try:
+                await self._changes.until(pred, max(0.0, step), device=device, what=what,
+                                          check=check)
+                return
+            except DeviceTimeout:
+                if not poll or self._loop.time() >= deadline:
+                    raise DeviceTimeout(device, f"{what}: not done within {timeout} s") from None
+            now = time.monotonic()
+            for a in poll:
+                if now - a.status_at >= self.status_poll:
+                    await self._confirm(a)
 
     # -- frames from the notifier thread ------------------------------------------------
     def _subscribe(self, a: _Axis) -> None:
         assert self.network is not None and self._loop is not None
         loop = self._loop
+
+        def next_seq() -> int:
+            self._seq += 1
+            return self._seq
 
         def on_tpdo(can_id: int, data: bytes, ts: float) -> None:
             if len(data) != PDO.size:
@@ -218,7 +320,10 @@ class Canopen402Gantry(Gantry):
                             bytes(data).hex())
                 return
             sw, pos = PDO.unpack(bytes(data))
-            loop.call_soon_threadsafe(self._on_status, a, sw, pos)
+            loop.call_soon_threadsafe(self._on_status, a, sw, pos, next_seq())
+
+        def on_sdo_response(can_id: int, data: bytes, ts: float) -> None:
+            a.sdo_seq = next_seq()       # runs before canopen's SDO client sees the frame
 
         def on_emcy(can_id: int, data: bytes, ts: float) -> None:
             if len(data) != 8:
@@ -233,17 +338,20 @@ class Canopen402Gantry(Gantry):
                 self.bad_frames += 1
                 return
             a.last_hb = time.monotonic()
-            if data[0] == canopen_bootup and a.nmt not in (0, canopen_bootup):
+            if data[0] == BOOTUP:
                 loop.call_soon_threadsafe(self._on_bootup, a)
             a.nmt = data[0]
 
-        self.network.subscribe(TPDO1 + a.cfg.node_id, on_tpdo)
-        self.network.subscribe(EMCY + a.cfg.node_id, on_emcy)
-        self.network.subscribe(HEARTBEAT + a.cfg.node_id, on_hb)
+        nid = a.cfg.node_id
+        self.network.subscribe(0x580 + nid, on_sdo_response)
+        self.network.subscribe(TPDO1 + nid, on_tpdo)
+        self.network.subscribe(EMCY + nid, on_emcy)
+        self.network.subscribe(HEARTBEAT + nid, on_hb)
 
-    def _on_status(self, a: _Axis, sw: int, pos: int) -> None:
-        a.sw, a.pos = sw, pos
-        a.seen += 1
+    def _on_status(self, a: _Axis, sw: int, pos: int, seq: int) -> None:
+        a.pos = pos
+        if seq > a.status_seq:
+            a.sw, a.status_seq, a.status_at = sw, seq, time.monotonic()
         if sw & cia402.SW_FAULT and self._state is not HealthState.CONNECTING:
             self._set_fault(DeviceFault(a.device, f"drive in fault (statusword 0x{sw:04X})"))
         self._wake()
@@ -256,8 +364,13 @@ class Canopen402Gantry(Gantry):
                                               f" (error register 0x{reg:02X})"))
 
     def _on_bootup(self, a: _Axis) -> None:
-        self._homed = False
-        self._set_fault(DeviceLost(a.device, "node rebooted (boot-up seen); homing lost"))
+        was = a.configured
+        a.configured = a.enabled = False
+        a.profile = None
+        if was:
+            self._homed = False
+            self._set_fault(DeviceFault(a.device, "boot-up: the drive restarted (NMT reset or "
+                                                  "power cycle); homing lost"))
 
     async def _watch(self) -> None:
         """Host heartbeat out, drive heartbeats in (consumer)."""
@@ -266,7 +379,7 @@ class Canopen402Gantry(Gantry):
             net = self.network
             if net is not None:
                 with contextlib.suppress(Exception):
-                    net.send_message(HEARTBEAT + self.host_node_id, bytes([cia402_nmt_op]))
+                    net.send_message(HEARTBEAT + self.host_node_id, bytes([NMT_OPERATIONAL]))
             if self._state in (HealthState.OK, HealthState.DEGRADED):
                 for a in self.axes.values():
                     limit = min(3 * a.hb_period, self.lost_max)
@@ -279,7 +392,8 @@ class Canopen402Gantry(Gantry):
 
     # -- connection ---------------------------------------------------------------------
     async def connect(self, timeout: float = 5.0) -> None:
-        """Open the bus and bring all drives to operation enabled (retry with backoff)."""
+        """Open the bus, configure every drive and enable it (retry with backoff).
+        While the stop is latched the drives are configured but not enabled."""
         self._loop = asyncio.get_running_loop()
         deadline = self._loop.time() + timeout
         while True:
@@ -305,51 +419,128 @@ class Canopen402Gantry(Gantry):
             for a in self.axes.values():
                 a.node = canopen.RemoteNode(a.cfg.node_id, self.eds)
                 a.node.sdo.RESPONSE_TIMEOUT = self.sdo_timeout
+                self._subscribe(a)            # before add_node: our SDO hook runs first
                 net.add_node(a.node)
-                self._subscribe(a)
             self._tasks.append(asyncio.create_task(self._watch(), name="canopen402-watch"))
         for a in self.axes.values():
             await self._configure(a)
-        for a in self.axes.values():
-            await self._enable(a)
+        if not self.latch.latched:
+            for a in self.axes.values():
+                await self._enable(a)
         self._state, self._detail = HealthState.OK, f"{self.bus['interface']}:{self.bus['channel']}"
 
     async def _configure(self, a: _Axis) -> None:
         assert a.node is not None
+        a.configured = a.enabled = False
         a.node.nmt.send_command(0x80)   # enter pre-operational
         dev = await self._read(a, 0x1000)
         if dev & 0xFFFF != cia402.DEVICE_PROFILE:
-            raise DeviceRefused(a.device, f"device type 0x{dev:08X} is not a CiA 402 drive")
-        rx = (await self._read(a, 0x1600, 1), await self._read(a, 0x1600, 2))
-        tx = (await self._read(a, 0x1A00, 1), await self._read(a, 0x1A00, 2))
-        if rx != cia402.RPDO1_MAP or tx != cia402.TPDO1_MAP:
-            raise DeviceRefused(a.device, "PDO mapping differs from the EDS defaults: RPDO1 "
-                                f"{[hex(v) for v in rx]}, TPDO1 {[hex(v) for v in tx]}")
+            raise DeviceRefused(a.device, f"0x1000 device type 0x{dev:08X} is not a CiA 402 "
+                                          "drive")
+        a.identity = tuple([await self._read(a, 0x1018, k) for k in (1, 2, 3)])
+        modes = await self._read(a, 0x6502)
+        for mode, label in ((cia402.MODE_PROFILE_POSITION, "profile position"),
+                            (cia402.MODE_HOMING, "homing")):
+            if not modes >> cia402.MODE_BITS[mode] & 1:
+                raise DeviceRefused(a.device, f"0x6502 supported drive modes = 0x{modes:08X}: "
+                                              f"no {label} (bit {cia402.MODE_BITS[mode]})")
+        if self.pdo == "configure":
+            await self._configure_pdos(a)
+        await self._verify_pdos(a)
         if self.drive_heartbeat is not None:  # configure the drive's producer time
             await self._write(a, 0x1017, round(self.drive_heartbeat * 1e3))
-        a.hb_period = max(0.001, await self._read(a, 0x1017) / 1e3)
+        hb = await self._read(a, 0x1017)
+        if hb == 0:
+            raise DeviceRefused(a.device, "0x1017 producer heartbeat time = 0 (off): set "
+                                          "drive_heartbeat or the drive's heartbeat")
+        a.hb_period = hb / 1e3
         await self._write(a, 0x1016, (self.host_node_id << 16) | round(self.deadman * 1e3), 1)
         await self._write(a, 0x6060, cia402.MODE_PROFILE_POSITION)
-        v, acc = self._limit(a.name)
-        await self._write(a, 0x6081, round(v / a.cfg.scale))
-        await self._write(a, 0x6083, round(acc / a.cfg.scale))
-        self._speed = 1.0
+        if self.halt_option is not None:
+            await self._write(a, 0x605D, self.halt_option)
+        await self._configure_homing(a)
+        a.profile = None
         a.last_hb = time.monotonic()
         a.node.nmt.send_command(0x01)   # start: operational
+        a.pos = await self._read(a, 0x6064)
+        a.target = a.pos
+        a.configured = True
+
+    async def _configure_pdos(self, a: _Axis) -> None:
+        """CiA 301's order: PDO invalid, mapping count 0, entries, count, valid."""
+        nid = a.cfg.node_id
+        for comm, mapping, cob, entries, tx in (
+                (0x1400, 0x1600, RPDO1 + nid, cia402.RPDO1_MAP, False),
+                (0x1800, 0x1A00, TPDO1 + nid, cia402.TPDO1_MAP, True)):
+            await self._write(a, comm, 0x80000000 | cob, 1)
+            await self._write(a, mapping, 0, 0)
+            for k, e in enumerate(entries, 1):
+                await self._write(a, mapping, e, k)
+            await self._write(a, mapping, len(entries), 0)
+            await self._write(a, comm, 255, 2)
+            if tx and self.tpdo_inhibit is not None:
+                await self._write(a, comm, round(self.tpdo_inhibit * 1e4), 3)
+            if tx and self.tpdo_event_timer is not None:
+                await self._write(a, comm, round(self.tpdo_event_timer * 1e3), 5)
+            await self._write(a, comm, cob, 1)
+
+    async def _verify_pdos(self, a: _Axis) -> None:
+        """Refuse a drive whose PDOs are not what this driver relies on."""
+        nid = a.cfg.node_id
+        for comm, mapping, cob, entries, name in (
+                (0x1400, 0x1600, RPDO1 + nid, cia402.RPDO1_MAP, "RPDO1"),
+                (0x1800, 0x1A00, TPDO1 + nid, cia402.TPDO1_MAP, "TPDO1")):
+            got = await self._read(a, comm, 1)
+            if got != cob:
+                why = "not valid (bit 31)" if got & 0x80000000 else f"needs 0x{cob:03X}"
+                raise DeviceRefused(a.device, f"0x{comm:04X}:1 {name} COB-ID = 0x{got:08X}: "
+                                              f"{why}")
+            tt = await self._read(a, comm, 2)
+            if tt not in (254, 255):
+                raise DeviceRefused(a.device, f"0x{comm:04X}:2 {name} transmission type = {tt}:"
+                                              " needs 254 or 255 (event-driven)")
+            n = await self._read(a, mapping, 0)
+            got_map = tuple([await self._read(a, mapping, k) for k in range(1, n + 1)])
+            if got_map != entries:
+                raise DeviceRefused(a.device, f"0x{mapping:04X} {name} mapping = "
+                                              f"{[f'0x{v:08X}' for v in got_map]}: needs "
+                                              f"{[f'0x{v:08X}' for v in entries]}")
+        if self.tpdo_event_timer is not None:
+            et = await self._read(a, 0x1800, 5)
+            if et != round(self.tpdo_event_timer * 1e3):
+                raise DeviceRefused(a.device, f"0x1800:5 TPDO1 event timer = {et} ms: "
+                                              f"configured {self.tpdo_event_timer * 1e3:.0f} ms")
+
+    async def _configure_homing(self, a: _Axis) -> None:
+        c = a.cfg
+        if c.homing_method is not None:
+            await self._write(a, 0x6098, c.homing_method)
+            fast, slow = c.homing_speeds
+            await self._write(a, 0x6099, max(1, round(fast / c.scale)), 1)
+            await self._write(a, 0x6099, max(1, round(slow / c.scale)), 2)
+            await self._write(a, 0x609A, max(1, round(c.homing_acceleration / c.scale)))
+        if c.home_offset is not None:
+            await self._write(a, 0x607C, round(c.home_offset / c.scale))
 
     async def _enable(self, a: _Axis, timeout: float = 1.0) -> None:
-        await self._wait(lambda: a.fresh, timeout, "first TPDO", a.device)
+        await self._confirm(a)
+        if cia402.state_of(a.sw) == cia402.FAULT_REACTION_ACTIVE:
+            await self._wait(lambda: cia402.state_of(a.sw) == cia402.FAULT, timeout,
+                             "fault reaction", a.device, poll=[a])
         if cia402.state_of(a.sw) == cia402.FAULT:
             self._send(a, cia402.FAULT_RESET)
-            await self._wait(lambda: cia402.state_of(a.sw) != cia402.FAULT, timeout,
-                             "fault reset", a.device)
+            await self._confirm(a)
+            await self._wait(lambda: a.fresh and cia402.state_of(a.sw) != cia402.FAULT,
+                             timeout, "fault reset", a.device, poll=[a])
         self._send(a, 0)
         for cw, state in ((cia402.SHUTDOWN, cia402.READY_TO_SWITCH_ON),
                           (cia402.SWITCH_ON, cia402.SWITCHED_ON),
                           (cia402.ENABLE_OPERATION, cia402.OPERATION_ENABLED)):
             self._send(a, cw, a.pos)
+            await self._confirm(a)
             await self._wait(lambda s=state: a.fresh and cia402.state_of(a.sw) == s, timeout,
-                             f"state '{state}'", a.device)
+                             f"state '{state}'", a.device, poll=[a])
+        a.enabled = True
 
     async def reset(self, timeout: float = 5.0) -> None:
         """Clear a fault: re-configure and re-enable all drives (homing is kept
@@ -358,70 +549,108 @@ class Canopen402Gantry(Gantry):
         await self.connect(timeout)
 
     # -- motion ---------------------------------------------------------------------------
-    async def _set_speed(self, speed: float) -> None:
-        if self._speed == speed:
-            return
-        for a in self.axes.values():
-            v, acc = self._limit(a.name)
-            await self._write(a, 0x6081, max(1, round(v * speed / a.cfg.scale)))
-            await self._write(a, 0x6083, max(1, round(acc * speed * speed / a.cfg.scale)))
-        self._speed = speed
-
-    def _ready(self) -> None:
+    async def _ready(self) -> None:
         self._check()
         if self._state not in (HealthState.OK, HealthState.DEGRADED):
             raise DeviceLost(self.name, f"not connected ({self._detail})")
+        for a in self.axes.values():
+            if not a.enabled:            # connected while latched: enable now
+                await self._enable(a)
+
+    def _line(self, values: dict[str, float], speed: float) -> dict[str, tuple[int, int, int]]:
+        """Per-axis (velocity, acceleration, deceleration) in increments so that
+        every axis's trapezoid is its distance times one shape: a straight line."""
+        dist = {ax: abs(values[ax] - a.pos * a.cfg.scale) for ax, a in self.axes.items()}
+        lim = {ax: self.limits.axis(ax) for ax in AXES}
+        moving = [ax for ax in AXES if dist[ax] > self.axes[ax].cfg.scale]
+        kv = min((lim[ax][0] * speed / dist[ax] for ax in moving), default=0.0)
+        ka = min((lim[ax][1] * speed * speed / dist[ax] for ax in moving), default=0.0)
+        out = {}
+        for ax, a in self.axes.items():
+            if ax in moving:
+                v, acc = dist[ax] * kv, dist[ax] * ka
+            else:
+                v, acc = lim[ax][0] * speed, lim[ax][1] * speed * speed
+            vi, ai = max(1, round(v / a.cfg.scale)), max(1, round(acc / a.cfg.scale))
+            out[ax] = (vi, ai, ai)
+        return out
+
+    async def _set_profiles(self, profiles: dict[str, tuple[int, int, int]], stops: int) -> None:
+        """Write the profile objects that differ from what the drive has."""
+        for ax, a in self.axes.items():
+            want, have = profiles[ax], a.profile
+            a.profile = None                    # unknown until every write went through
+            for k, index in enumerate((0x6081, 0x6083, 0x6084)):
+                if have is None or have[k] != want[k]:
+                    self._guard(stops, "profile")
+                    await self._write(a, index, want[k])
+            a.profile = want
 
     async def _home(self, timeout: float) -> None:
-        self._ready()
+        await self._ready()
         stops = self.stop_count
         assert self._loop is not None
         deadline = self._loop.time() + timeout
         self._homed = False
         for group in self.home_order:
             axes = [self.axes[ax] for ax in group]
-            for a in axes:
-                await self._write(a, 0x6060, cia402.MODE_HOMING)
-                self._send(a, cia402.ENABLE_OPERATION)
-            for a in axes:
-                self._send(a, cia402.ENABLE_OPERATION | cia402.CW_NEW_SET_POINT)
             try:
-                await self._wait(
-                    lambda axes=axes: all(a.fresh and a.sw & _HOMED == _HOMED for a in axes),
-                    max(0.0, deadline - self._loop.time()), f"homing {group}", stops=stops)
-                bad = [a for a in axes if a.sw & cia402.SW_HOMING_ERROR]
-                if bad:
-                    raise DeviceFault(bad[0].device, "homing error")
+                for a in axes:
+                    await self._write(a, 0x6060, cia402.MODE_HOMING)
+                self._guard(stops, f"homing {group}")
+                for a in axes:
+                    self._send(a, cia402.ENABLE_OPERATION)
+                for a in axes:
+                    self._send(a, cia402.ENABLE_OPERATION | cia402.CW_NEW_SET_POINT)
+                for a in axes:
+                    await self._confirm(a)
+
+                def done(axes=axes) -> bool:
+                    for a in axes:
+                        if a.fresh and a.sw & cia402.SW_HOMING_ERROR:
+                            raise DeviceFault(a.device, f"homing error (method "
+                                                        f"{a.cfg.homing_method or 'of the drive'})")
+                    return all(a.fresh and a.sw & _HOMED == _HOMED for a in axes)
+                await self._wait(done, max(0.0, deadline - self._loop.time()),
+                                 f"homing {group}", stops=stops, poll=axes)
             finally:
                 for a in axes:
                     with contextlib.suppress(DeviceError):
-                        self._send(a, cia402.ENABLE_OPERATION, a.pos)
+                        if self.stop_count == stops:
+                            self._send(a, cia402.ENABLE_OPERATION, stale=False)
                         await self._write(a, 0x6060, cia402.MODE_PROFILE_POSITION)
+            for a in axes:
+                a.pos = await self._read(a, 0x6064)
+                a.target = a.pos
         self._homed = True
 
     async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
         values = dict(zip(AXES, pose.as_tuple(), strict=True))
-        self._ready()
+        await self._ready()
         stops = self.stop_count
-        await self._set_speed(speed)
+        await self._set_profiles(self._line(values, speed), stops)
+        self._guard(stops, f"move to {pose}")
         targets = {ax: round(values[ax] / self.axes[ax].cfg.scale) for ax in AXES}
         run = cia402.ENABLE_OPERATION | cia402.CW_CHANGE_IMMEDIATELY
         ack = cia402.SW_SET_POINT_ACK
+        axes = list(self.axes.values())
         try:
             for ax, a in self.axes.items():
                 self._send(a, run | cia402.CW_NEW_SET_POINT, targets[ax])
-            await self._wait(lambda: all(a.fresh and a.sw & ack for a in self.axes.values()),
-                             min(timeout, 1.0), "set-point acknowledge", stops=stops)
-            for a in self.axes.values():
-                self._send(a, run)
+            for a in axes:
+                await self._confirm(a)
+            await self._wait(lambda: all(a.fresh and a.sw & ack for a in axes),
+                             min(timeout, 1.0), "set-point acknowledge", stops=stops, poll=axes)
+            for a in axes:
+                self._send(a, run, stale=False)
 
             def done() -> bool:
-                for a in self.axes.values():
+                for a in axes:
                     if a.sw & cia402.SW_FOLLOWING_ERROR:
                         raise DeviceFault(a.device, "following error")
                 return all(a.fresh and not a.sw & ack and a.sw & cia402.SW_TARGET_REACHED
-                           for a in self.axes.values())
-            await self._wait(done, timeout, f"move to {pose}", stops=stops)
+                           for a in axes)
+            await self._wait(done, timeout, f"move to {pose}", stops=stops, poll=axes)
         except DeviceTimeout:
             await self._halt()
             raise
@@ -431,7 +660,8 @@ class Canopen402Gantry(Gantry):
         if self.network is not None:
             for a in self.axes.values():
                 with contextlib.suppress(DeviceError):
-                    self._send(a, a.cw | cia402.CW_HALT)
+                    self._send(a, (a.cw & ~cia402.CW_NEW_SET_POINT) | cia402.CW_HALT,
+                               stale=False)
         self._wake()
 
     def _pose(self) -> Pose:
@@ -457,7 +687,8 @@ class Canopen402Gantry(Gantry):
                 await t
         self._tasks.clear()
         if self.network is not None:
-            await self._halt()
+            if not self.latch.latched:     # a latched stop has halted them already
+                await self._halt()
             net, self.network = self.network, None
             await asyncio.get_running_loop().run_in_executor(self._exec, net.disconnect)
         self._exec.shutdown(wait=False)
@@ -465,6 +696,3 @@ class Canopen402Gantry(Gantry):
 
 
 CanopenGantry = Canopen402Gantry   # the name the daemon's wiring uses
-canopen_bootup = 0x00
-cia402_nmt_op = 0x05
-_HOMED = cia402.SW_HOMING_ATTAINED | cia402.SW_TARGET_REACHED

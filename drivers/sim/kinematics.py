@@ -99,7 +99,7 @@ def plan_axis(p0: float, v0: float, end: float, v: float, a: float, d: float) ->
         s = 1.0 if dist > 0 else -1.0 if dist < 0 else (1.0 if u < 0 else -1.0)
         toward = u * s          # speed toward the target (negative: away)
         if dist == 0.0 and u == 0.0:
-            return segs
+            return segs or [Segment(0.0, end, 0.0, 0.0)]
         if toward < 0 or toward * toward / (2 * d) > abs(dist) + 1e-12:
             seg = Segment(abs(u) / d, p, u, -math.copysign(d, u))
         elif toward > v * (1 + 1e-9):

@@ -24,16 +24,31 @@ NMT_PRE_OPERATIONAL = 0x7F
 NMT_BOOTUP = 0x00
 
 
+def connect_network(**bus):
+    """A connected ``canopen.Network`` on python-can ``bus`` options
+    (``interface``, ``channel``, ...); ``interface="udp_relay"`` is the
+    loopback relay bus of ``drivers.canopen.udpbus`` (drives in other
+    processes)."""
+    import canopen
+
+    bus = dict(bus)
+    if bus.get("interface") == "udp_relay":
+        from drivers.canopen.udpbus import UdpRelayBus
+
+        bus.pop("interface")
+        bus.pop("bitrate", None)
+        net = canopen.Network(UdpRelayBus(**bus))
+        return net.connect()
+    return canopen.Network().connect(**bus)
+
+
 async def open_network(bus: dict, loop, executor, device: str):
     """Connect a ``canopen.Network`` to the python-can ``bus`` options off the
     event loop (canopen blocks); DeviceLost naming ``device`` if it cannot."""
-    import canopen
-
     from drivers.errors import DeviceLost
 
-    net = canopen.Network()
     try:
-        await loop.run_in_executor(executor, lambda: net.connect(**bus))
+        net = await loop.run_in_executor(executor, lambda: connect_network(**bus))
     except Exception as e:  # python-can raises CanError/OSError/ValueError by backend
         raise DeviceLost(device, f"cannot open CAN bus {bus}: {e}") from e
     return net

@@ -76,7 +76,7 @@ from dataclasses import dataclass
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from drivers.canopen import AXIS_EDS, TPDO1, cia402
+from drivers.canopen import AXIS_EDS, TPDO1, cia402, connect_network
 from drivers.canopen.cia402 import (
     CW_CHANGE_IMMEDIATELY,
     CW_HALT,
@@ -429,8 +429,8 @@ class Cia402Gantry(TickingEmulator):
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        self.network = canopen.Network()
-        self.network.connect(interface=self.interface, channel=self.channel, **self.bus_kwargs)
+        self.network = connect_network(interface=self.interface, channel=self.channel,
+                                       **self.bus_kwargs)
         for k, (ax, nid) in enumerate(self.nodes.items()):
             d = Cia402Drive(ax, nid, self.scales[ax], self.world, self.settings[ax],
                             self._mutex, power_up_offset=7919 * (k + 1))

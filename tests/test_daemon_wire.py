@@ -1,6 +1,7 @@
 """The daemon over the real wire drivers (config/sim-wire.toml): CANopen CiA 402
-gantry, Modbus TCP PLC and the gripper on PLC registers, against emulators
-that move the pybullet world in wall time."""
+gantry whose four drives run in their own processes (on the loopback relay
+bus, the world following their positions), Modbus TCP PLC and the gripper on
+PLC registers, against emulators that move the pybullet world in wall time."""
 
 from __future__ import annotations
 

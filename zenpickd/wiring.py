@@ -158,12 +158,21 @@ def start_emulators(cfg: Config, world, options: dict[str, dict]) -> list:
         if cfg.gripper.backend == "plc":
             options["gripper"]["port"] = port
     if want["gantry"] and cfg.gantry.backend == "canopen":
-        from drivers.emulators.cia402 import Cia402Gantry
-
+        # emulate = "processes": one process per drive on the loopback relay bus,
+        # the world follows their positions (drivers/emulators/cia402_process.py);
+        # emulate = true: the drives in this process on the configured bus
         o = options["gantry"]
-        emu = Cia402Gantry(world, channel=o.get("channel", "zenpick"),
-                           interface=o.get("interface", "virtual"), home_positions=home)
-        emu.start()
+        if cfg.gantry.options.get("emulate") == "processes":
+            from drivers.emulators.cia402_process import DriveProcesses
+
+            emu = DriveProcesses(world, home_positions=home).start()
+            o["interface"], o["channel"] = emu.interface, emu.channel
+        else:
+            from drivers.emulators.cia402 import Cia402Gantry
+
+            emu = Cia402Gantry(world, channel=o.get("channel", "zenpick"),
+                               interface=o.get("interface", "virtual"), home_positions=home)
+            emu.start()
         started.append(emu)
     if want["gantry"] and cfg.gantry.backend == "serial":
         from drivers.emulators.grbl import GrblEmulator

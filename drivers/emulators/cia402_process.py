@@ -3,12 +3,12 @@
 A drive is its own device with its own clock: each axis runs
 ``drivers.emulators.cia402.Cia402Gantry`` (one node) in a process of its
 own (``python -m drivers.emulators.cia402_process``), with its own
-kinematic axis (``KinematicCell``) stepped by its own thread, on the
+kinematic axis (``KinematicCell``) stepped every 1 ms by its own thread, on the
 loopback relay bus (``drivers.canopen.udpbus``; its hub is a process too).
 
 Coupling to the world, not over our CAN traffic: ``SharedAxes``, a
 ``multiprocessing.shared_memory`` block of (position, velocity) per axis
-(float64), that each drive process writes every tick and the world's
+(float64), that each drive process writes every step and the world's
 gantry reads on every step (``GantryModel.follow``). The world therefore
 shows where the drives are; it does not command them (an e-stop in the
 world does not halt them: the PLC's e-stop chain does that on a real
@@ -29,6 +29,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
 
@@ -243,17 +244,23 @@ def _serve(spec: dict) -> None:
     cell = KinematicCell()
     cell.gantry.position[ax] = shared.read()[ax][0]
     stop = threading.Event()
-    stepper = threading.Thread(target=cell.run_realtime, args=(stop, 0.001), daemon=True)
-    stepper.start()
 
-    def publish() -> None:
-        with cell.lock:
-            shared.write(ax, cell.gantry.position[ax], cell.gantry.axis_velocity(ax))
+    def step_and_publish() -> None:     # the drive's own clock: 1 ms steps
+        last = time.monotonic()
+        while not stop.wait(0.001):
+            now = time.monotonic()
+            with cell.lock:
+                cell.step(now - last)
+                shared.write(ax, cell.gantry.position[ax], cell.gantry.axis_velocity(ax))
+            last = now
+
+    stepper = threading.Thread(target=step_and_publish, daemon=True)
+    stepper.start()
 
     settings = DriveSettings(**spec["settings"]).with_(serial=spec["serial"])
     emu = Cia402Gantry(cell, channel=spec["channel"], interface="udp_relay",
                        nodes={ax: spec["node_id"]}, scales={ax: spec["scale"]},
-                       settings={ax: settings}, tick=spec["tick"], on_tick=publish)
+                       settings={ax: settings}, tick=spec["tick"])
     emu.start()
     drive = emu.drives[ax]
     print(json.dumps({"ready": True, "pid": os.getpid()}), flush=True)

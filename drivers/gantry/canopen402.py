@@ -320,7 +320,8 @@ class Canopen402Gantry(Gantry):
                             bytes(data).hex())
                 return
             sw, pos = PDO.unpack(bytes(data))
-            loop.call_soon_threadsafe(self._on_status, a, sw, pos, next_seq())
+            with contextlib.suppress(RuntimeError):      # the loop closed under us
+                loop.call_soon_threadsafe(self._on_status, a, sw, pos, next_seq())
 
         def on_sdo_response(can_id: int, data: bytes, ts: float) -> None:
             a.sdo_seq = next_seq()       # runs before canopen's SDO client sees the frame
@@ -331,7 +332,8 @@ class Canopen402Gantry(Gantry):
                 log.warning("%s: EMCY of %d bytes ignored", a.device, len(data))
                 return
             code, reg = struct.unpack_from("<HB", bytes(data))
-            loop.call_soon_threadsafe(self._on_emcy, a, code, reg)
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._on_emcy, a, code, reg)
 
         def on_hb(can_id: int, data: bytes, ts: float) -> None:
             if len(data) < 1:
@@ -339,7 +341,8 @@ class Canopen402Gantry(Gantry):
                 return
             a.last_hb = time.monotonic()
             if data[0] == BOOTUP:
-                loop.call_soon_threadsafe(self._on_bootup, a)
+                with contextlib.suppress(RuntimeError):
+                    loop.call_soon_threadsafe(self._on_bootup, a)
             a.nmt = data[0]
 
         nid = a.cfg.node_id

@@ -130,6 +130,26 @@ class DriveSettings:
         return dataclasses.replace(self, **kw)
 
 
+def settings_for(nodes: dict[str, int], scales: dict[str, float],
+                 settings: DriveSettings | dict[str, DriveSettings] | None,
+                 home_positions: dict[str, float] | None) -> dict[str, DriveSettings]:
+    """Per-axis settings: ``settings`` (one for all, or per axis); an axis in
+    ``home_positions`` (world m) without its own settings is commissioned to
+    home there: a home switch at that position, method 19, and the home
+    offset that makes the drive count world coordinates."""
+    base = settings if isinstance(settings, DriveSettings) else DriveSettings()
+    per = settings if isinstance(settings, dict) else {}
+    out = {}
+    for ax in nodes:
+        s = per.get(ax, base)
+        if home_positions and ax in home_positions and ax not in per:
+            pos = home_positions[ax]
+            s = s.with_(home_switch=pos, homing_method=19,
+                        home_offset=round(pos / scales[ax]))
+        out[ax] = s
+    return out
+
+
 class Cia402Drive(Node301):
     """One drive: CiA 301 node + the CiA 402 application on ``world.gantry[axis]``."""
 
@@ -402,7 +422,8 @@ class Cia402Drive(Node301):
 
 class Cia402Gantry(TickingEmulator):
     """CiA 402 drives on ``interface``/``channel`` (one per axis in ``nodes``),
-    moving ``world.gantry``; ``settings``: one DriveSettings for all or per axis."""
+    moving ``world.gantry``; ``settings``: one DriveSettings for all or per
+    axis; ``home_positions``: see ``settings_for``."""
 
     def __init__(self, world: AxisBackend, channel: str, interface: str = "virtual",
                  nodes: dict[str, int] | None = None, scales: dict[str, float] | None = None,
@@ -412,15 +433,7 @@ class Cia402Gantry(TickingEmulator):
         self.world, self.channel, self.interface = world, channel, interface
         self.nodes = dict(nodes or DEFAULT_NODES)
         self.scales = {ax: (scales or DEFAULT_SCALES)[ax] for ax in self.nodes}
-        base = settings if isinstance(settings, DriveSettings) else DriveSettings()
-        per = settings if isinstance(settings, dict) else {}
-        switches = dict(home_positions or {})
-        self.settings = {}
-        for ax in self.nodes:
-            s = per.get(ax, base)
-            if ax in switches and ax not in per:
-                s = s.with_(home_switch=switches[ax])
-            self.settings[ax] = s
+        self.settings = settings_for(self.nodes, self.scales, settings, home_positions)
         self.tick, self.on_tick, self.bus_kwargs = tick, on_tick, bus_kwargs
         self.network: canopen.Network | None = None
         self.drives: dict[str, Cia402Drive] = {}

@@ -34,7 +34,7 @@ from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
 
 from drivers.canopen.device import Received
-from drivers.emulators.cia402 import DEFAULT_NODES, DEFAULT_SCALES, DriveSettings
+from drivers.emulators.cia402 import DEFAULT_NODES, DEFAULT_SCALES, DriveSettings, settings_for
 
 AXES = ("x", "y", "z", "yaw")
 ROOT = Path(__file__).resolve().parents[2]
@@ -132,8 +132,7 @@ class DriveProcesses:
     """One process per drive (and one for the bus relay), coupled to ``world``.
 
     ``channel`` / ``interface`` name the bus for the drivers once ``start()``
-    returned. Settings as ``Cia402Gantry``'s (``home_positions`` = home
-    switch positions, world m)."""
+    returned. Settings as ``Cia402Gantry``'s (``cia402.settings_for``)."""
 
     interface = "udp_relay"
 
@@ -145,14 +144,7 @@ class DriveProcesses:
         self.world = world
         self.nodes = dict(nodes or DEFAULT_NODES)
         self.scales = {ax: (scales or DEFAULT_SCALES)[ax] for ax in self.nodes}
-        base = settings if isinstance(settings, DriveSettings) else DriveSettings()
-        per = settings if isinstance(settings, dict) else {}
-        self.settings = {}
-        for ax in self.nodes:
-            s = per.get(ax, base)
-            if home_positions and ax in home_positions and ax not in per:
-                s = s.with_(home_switch=home_positions[ax])
-            self.settings[ax] = s
+        self.settings = settings_for(self.nodes, self.scales, settings, home_positions)
         self.tick, self.start_timeout = tick, start_timeout
         self.channel: str | None = None
         self.shared: SharedAxes | None = None

@@ -134,6 +134,11 @@ class Node301:
     def on_heartbeat_lost(self, node_id: int, silent: float) -> None:
         """The consumer heartbeat of ``node_id`` was missed."""
 
+    def app_event(self, n: int, data: bytes, last: bytes | None) -> bool:
+        """Whether new data of event-driven TPDO ``n`` is an event (the device
+        profile's rule; CiA 301's default: any change)."""
+        return data != last
+
     # -- object access --------------------------------------------------------------
     def value(self, index: int, sub: int = 0) -> int:
         """The stored value of an object (written, else its default)."""
@@ -434,7 +439,7 @@ class Node301:
             if cob & 0x80000000 or self.value(0x1800 + t.n, 2) < 254:
                 continue
             data = self._tpdo_data(t)
-            if data != t.last:
+            if t.last is not None and data != t.last and self.app_event(t.n, data, t.last):
                 t.changed = True
             inhibit = self.value(0x1800 + t.n, 3) * 1e-4
             timer = self.value(0x1800 + t.n, 5) * 1e-3

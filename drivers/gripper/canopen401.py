@@ -1,13 +1,22 @@
 """Gripper on a CANopen CiA 401 I/O node: analog out = opening command,
 analog in = opening sensor (``drivers/eds/cia401_io.eds``).
 
-PDOs as the EDS defaults (RPDO1 = 0x6411:1 int16, TPDO1 = 0x6401:1 int16,
-checked by SDO at ``connect``); one count is ``scale`` m. ``set_opening``
-sends RPDO1 and waits until the sensor settles (reached, or blocked by an
-object: ``drivers.gripper.settle``). Heartbeat consumer as for the gantry:
-no heartbeat for ``min(3 x period, lost_max)`` is ``DeviceLost("gripper")``.
-SDO runs off the event loop; frames reach the loop by
-``call_soon_threadsafe``.
+Connect: NMT pre-operational; the device type must be CiA 401 with
+analogue inputs and outputs (0x1000 bits 18/19); the PDOs, RPDO1 =
+0x6411:1 (int16) and TPDO1 = 0x6401:1 (int16) event-driven: with
+``pdo="configure"`` (default) it writes their communication and mapping
+parameters, enables analogue input events (0x6423 = TRUE) with
+``sensor_delta`` counts (0x6426:1) and the event timer when given; with
+``pdo="verify"`` it refuses a node set otherwise (``DeviceRefused``
+naming the object and the value). One count is ``scale`` m.
+
+``set_opening`` sends RPDO1 and waits until the sensor settles (reached,
+or blocked by an object: ``drivers.gripper.settle``); readings come from
+TPDOs, and by SDO when no TPDO came for ``sensor_poll`` s (a node that
+sends on change is silent once the fingers stop). Heartbeat consumer as for
+the gantry: no heartbeat for ``min(3 x period, lost_max)`` is
+``DeviceLost("gripper")``. SDO runs off the event loop; frames reach the
+loop by ``call_soon_threadsafe``.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1, open_network
 from drivers.changes import Changes
-from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused
+from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gripper.base import Gripper
 from drivers.gripper.settle import Settle
 from drivers.health import Health, HealthState
@@ -32,21 +41,28 @@ from drivers.health import Health, HealthState
 log = logging.getLogger("drivers.gripper.canopen401")
 I16 = struct.Struct("<h")
 RPDO_MAP, TPDO_MAP = 0x64110110, 0x64010110
+ANALOG_IO = 0x0C            # 0x1000 bits 18 (analogue inputs) and 19 (outputs), >> 16
 
 
 class Canopen401Gripper(Gripper):
     def __init__(self, node_id: int = 5, interface: str = "socketcan", channel: str = "can0",
                  bitrate: int | None = 500_000, scale: float = 1e-5, max_opening: float = 0.30,
                  sdo_timeout: float = 0.3, lost_max: float = 0.15, name: str = "gripper",
+                 pdo: str = "configure", tpdo_event_timer: float | None = None,
+                 sensor_delta: int = 1, sensor_poll: float = 0.02,
                  bus_options: dict | None = None) -> None:
         if not max_opening / scale <= 32767:
             raise ValueError(f"max_opening {max_opening} m needs more than int16 counts of "
                              f"{scale} m")
+        if pdo not in ("configure", "verify"):
+            raise ValueError(f"pdo must be 'configure' or 'verify', got {pdo!r}")
         self.name, self.node_id, self.scale, self.max_opening = name, node_id, scale, max_opening
         self.bus = {"interface": interface, "channel": channel, **(bus_options or {})}
         if bitrate is not None and interface != "virtual":
             self.bus["bitrate"] = bitrate
         self.sdo_timeout, self.lost_max = sdo_timeout, lost_max
+        self.pdo, self.tpdo_event_timer = pdo, tpdo_event_timer
+        self.sensor_delta, self.sensor_poll = sensor_delta, sensor_poll
         self.network: canopen.Network | None = None
         self.node: canopen.RemoteNode | None = None
         self._exec = ThreadPoolExecutor(1, thread_name_prefix="canopen401-sdo")
@@ -65,9 +81,26 @@ class Canopen401Gripper(Gripper):
         try:
             return await self._loop.run_in_executor(self._exec, fn)
         except SdoAbortedError as e:
-            raise DeviceFault(self.name, f"SDO {what} aborted: {e}") from e
+            if e.code in (0x08000020, 0x08000021):
+                raise DeviceFault(self.name, f"SDO {what} aborted: {e}") from e
+            raise DeviceRefused(self.name, f"SDO {what} refused: {e}") from e
         except SdoCommunicationError as e:
             raise DeviceLost(self.name, f"SDO {what}: no answer ({e})") from e
+
+    def _var(self, index: int, sub: int):
+        obj = self.node.sdo[index]
+        return obj if isinstance(obj, canopen.sdo.SdoVariable) else obj[sub]
+
+    async def _read(self, index: int, sub: int = 0) -> int:
+        var = self._var(index, sub)
+        return int(await self._sdo(f"read 0x{index:04X}:{sub}", lambda: var.raw))
+
+    async def _write(self, index: int, value: int, sub: int = 0) -> None:
+        var = self._var(index, sub)
+
+        def put() -> None:
+            var.raw = value
+        await self._sdo(f"write 0x{index:04X}:{sub}={value}", put)
 
     async def connect(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -79,25 +112,63 @@ class Canopen401Gripper(Gripper):
             net.add_node(self.node)
             net.subscribe(TPDO1 + self.node_id, self._on_tpdo)
             net.subscribe(HEARTBEAT + self.node_id, self._on_hb)
-        node = self.node
-        node.nmt.send_command(0x80)
-        dev = await self._sdo("read 0x1000", lambda: node.sdo[0x1000].raw)
-        if dev & 0xFFFF != 401:
-            raise DeviceRefused(self.name, f"device type 0x{dev:08X} is not a CiA 401 I/O node")
-        rx = await self._sdo("read 0x1600:1", lambda: node.sdo[0x1600][1].raw)
-        tx = await self._sdo("read 0x1A00:1", lambda: node.sdo[0x1A00][1].raw)
-        if (rx, tx) != (RPDO_MAP, TPDO_MAP):
-            raise DeviceRefused(self.name, f"PDO mapping differs from the EDS defaults: "
-                                           f"RPDO1 0x{rx:08X}, TPDO1 0x{tx:08X}")
-        self._hb_period = max(0.001, await self._sdo("read 0x1017",
-                                                     lambda: node.sdo[0x1017].raw) / 1e3)
+        self.node.nmt.send_command(0x80)
+        dev = await self._read(0x1000)
+        if dev & 0xFFFF != 401 or (dev >> 16) & ANALOG_IO != ANALOG_IO:
+            raise DeviceRefused(self.name, f"0x1000 device type 0x{dev:08X} is not a CiA 401 "
+                                           "node with analogue inputs and outputs")
+        if self.pdo == "configure":
+            await self._configure_pdos()
+        await self._verify_pdos()
+        self._hb_period = max(0.001, await self._read(0x1017) / 1e3)
         self._last_hb = time.monotonic()
-        node.nmt.send_command(0x01)
+        self.node.nmt.send_command(0x01)
         if self._watch is None:
             self._watch = asyncio.create_task(self._watchdog(), name="canopen401-watch")
-        t0 = time.monotonic()
-        await self._wait(lambda: self._sensed_at > t0, 1.0, "first sensor TPDO")
+        await self._poll_sensor()
         self._state, self._detail = HealthState.OK, f"node {self.node_id} on {self.bus['channel']}"
+
+    async def _configure_pdos(self) -> None:
+        nid = self.node_id
+        for comm, mapping, cob, entry in ((0x1400, 0x1600, RPDO1 + nid, RPDO_MAP),
+                                          (0x1800, 0x1A00, TPDO1 + nid, TPDO_MAP)):
+            await self._write(comm, 0x80000000 | cob, 1)
+            await self._write(mapping, 0, 0)
+            await self._write(mapping, entry, 1)
+            await self._write(mapping, 1, 0)
+            await self._write(comm, 255, 2)
+            if comm == 0x1800 and self.tpdo_event_timer is not None:
+                await self._write(comm, round(self.tpdo_event_timer * 1e3), 5)
+            await self._write(comm, cob, 1)
+        await self._write(0x6426, self.sensor_delta, 1)
+        await self._write(0x6423, 1)
+
+    async def _verify_pdos(self) -> None:
+        nid = self.node_id
+        for comm, mapping, cob, entry, name in ((0x1400, 0x1600, RPDO1 + nid, RPDO_MAP, "RPDO1"),
+                                                (0x1800, 0x1A00, TPDO1 + nid, TPDO_MAP, "TPDO1")):
+            got = await self._read(comm, 1)
+            if got != cob:
+                raise DeviceRefused(self.name, f"0x{comm:04X}:1 {name} COB-ID = 0x{got:08X}: "
+                                               f"needs 0x{cob:03X}, valid")
+            tt = await self._read(comm, 2)
+            if tt not in (254, 255):
+                raise DeviceRefused(self.name, f"0x{comm:04X}:2 {name} transmission type = "
+                                               f"{tt}: needs 254 or 255 (event-driven)")
+            n = await self._read(mapping, 0)
+            got_map = [await self._read(mapping, k) for k in range(1, n + 1)]
+            if got_map != [entry]:
+                raise DeviceRefused(self.name, f"0x{mapping:04X} {name} mapping = "
+                                               f"{[f'0x{v:08X}' for v in got_map]}: needs "
+                                               f"['0x{entry:08X}']")
+        if not await self._read(0x6423) and not await self._read(0x1800, 5):
+            raise DeviceRefused(self.name, "0x6423 analogue input interrupt enable = FALSE and "
+                                           "0x1800:5 event timer = 0: the sensor is never sent")
+
+    async def _poll_sensor(self) -> None:
+        """One sensor reading by SDO."""
+        v = await self._read(0x6401, 1)
+        self._on_sensor(I16.unpack(I16.pack(v))[0] * self.scale)
 
     # -- frames (notifier thread) ---------------------------------------------------
     def _on_tpdo(self, can_id: int, data: bytes, ts: float) -> None:
@@ -135,7 +206,21 @@ class Canopen401Gripper(Gripper):
             raise type(self._fault)(self._fault.device, self._fault.message)
 
     async def _wait(self, pred, timeout: float, what: str) -> None:
-        await self._changes.until(pred, timeout, device=self.name, what=what, check=self._check)
+        """Until ``pred()``; the sensor is read by SDO when no TPDO came for
+        ``sensor_poll`` s."""
+        deadline = self._loop.time() + timeout
+        while True:
+            left = deadline - self._loop.time()
+            try:
+                await self._changes.until(pred, max(0.0, min(left, self.sensor_poll)),
+                                          device=self.name, what=what, check=self._check)
+                return
+            except DeviceTimeout:
+                if self._loop.time() >= deadline:
+                    raise DeviceTimeout(self.name, f"{what}: not done within {timeout} s"
+                                        ) from None
+            if time.monotonic() - self._sensed_at >= self.sensor_poll:
+                await self._poll_sensor()
 
     # -- Gripper --------------------------------------------------------------------------
     async def _set_opening(self, opening: float, timeout: float) -> float:

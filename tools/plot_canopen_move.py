@@ -21,25 +21,25 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from drivers.canopen import cia402
-from drivers.emulators.cia402 import Cia402Gantry
+from drivers.emulators.cia402 import Cia402Gantry, DriveSettings
 from drivers.emulators.standin import KinematicCell
 from drivers.gantry.base import Pose
 from drivers.gantry.canopen402 import Canopen402Gantry
 
 
-async def run(out: str) -> dict:
+async def run(out: str, event_timer: int) -> dict:
     world = KinematicCell()
     stop = threading.Event()
     threading.Thread(target=world.run_realtime, args=(stop,), daemon=True).start()
-    emu = Cia402Gantry(world, channel="plot-move")
+    emu = Cia402Gantry(world, channel="plot-move", settings=DriveSettings(event_timer=event_timer))
     emu.start()
-    g = Canopen402Gantry(interface="virtual", channel="plot-move")
+    g = Canopen402Gantry(interface="virtual", channel="plot-move", pdo="verify")
     rows: list[tuple[float, int, int, int]] = []
     x = g.axes["x"]
     orig = g._on_status
 
-    def spy(a, sw, pos):
-        orig(a, sw, pos)
+    def spy(a, sw, pos, seq):
+        orig(a, sw, pos, seq)
         if a is x:
             rows.append((time.monotonic(), sw, pos, a.cw))
     g._on_status = spy
@@ -61,7 +61,8 @@ async def run(out: str) -> dict:
                                    gridspec_kw={"height_ratios": [2, 1]})
     ax1.plot(t, [r[2] * x.cfg.scale for r in rows], lw=1.5)
     ax1.set_ylabel("x position actual (m)")
-    ax1.set_title("CiA 402 profile position: two moves of the x axis, TPDO by TPDO")
+    ax1.set_title("CiA 402 profile position: two moves of the x axis, TPDO by TPDO\n"
+                  f"(the drives' TPDO event timer {event_timer} ms)", fontsize=10)
     bits = [("controlword bit 4: new set-point", lambda r: r[3] & cia402.CW_NEW_SET_POINT),
             ("statusword bit 12: set-point ack", lambda r: r[1] & cia402.SW_SET_POINT_ACK),
             ("statusword bit 10: target reached", lambda r: r[1] & cia402.SW_TARGET_REACHED)]
@@ -79,4 +80,7 @@ async def run(out: str) -> dict:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs/img/canopen-move.png")
-    print(json.dumps(asyncio.run(run(ap.parse_args().out))))
+    ap.add_argument("--event-timer", type=int, default=10,
+                    help="the drives' TPDO1 event timer, ms (0: on change only)")
+    args = ap.parse_args()
+    print(json.dumps(asyncio.run(run(args.out, args.event_timer))))

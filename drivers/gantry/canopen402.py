@@ -526,19 +526,25 @@ class Canopen402Gantry(Gantry):
             await self._write(a, 0x607C, round(c.home_offset / c.scale))
 
     async def _enable(self, a: _Axis, timeout: float = 1.0) -> None:
+        """The state machine to operation enabled; refused once the stop latches
+        (a controlword reaches no drive after stop())."""
+        self.latch.check(f"enabling {a.device}")
         await self._confirm(a)
         if cia402.state_of(a.sw) == cia402.FAULT_REACTION_ACTIVE:
             await self._wait(lambda: cia402.state_of(a.sw) == cia402.FAULT, timeout,
                              "fault reaction", a.device, poll=[a])
         if cia402.state_of(a.sw) == cia402.FAULT:
+            self.latch.check(f"fault reset of {a.device}")
             self._send(a, cia402.FAULT_RESET)
             await self._confirm(a)
             await self._wait(lambda: a.fresh and cia402.state_of(a.sw) != cia402.FAULT,
                              timeout, "fault reset", a.device, poll=[a])
+        self.latch.check(f"enabling {a.device}")
         self._send(a, 0)
         for cw, state in ((cia402.SHUTDOWN, cia402.READY_TO_SWITCH_ON),
                           (cia402.SWITCH_ON, cia402.SWITCHED_ON),
                           (cia402.ENABLE_OPERATION, cia402.OPERATION_ENABLED)):
+            self.latch.check(f"enabling {a.device}")
             self._send(a, cw, a.pos)
             await self._confirm(a)
             await self._wait(lambda s=state: a.fresh and cia402.state_of(a.sw) == s, timeout,

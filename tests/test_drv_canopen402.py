@@ -529,3 +529,22 @@ def test_axes_from_config_tables_and_their_validation():
         CanopenGantry(axes={"x": {"node_id": 1, "scale": 1e-5}})
     with pytest.raises(ValueError, match=r"pdo must be one of"):
         CanopenGantry(pdo="trust")
+
+
+def test_cia402_eds_has_identity_mapping_flags_and_every_object_used():
+    import canopen
+
+    from drivers.canopen import AXIS_EDS
+    od = canopen.import_od(str(AXIS_EDS), 1)
+    ident = [od[0x1018][k].default for k in (1, 2, 3)]
+    assert ident == [0x5A, 0x00040201, 0x00020000]
+    info = od.device_information
+    assert (info.vendor_number, info.product_number, info.revision_number) == tuple(ident)
+    for entry in cia402.RPDO1_MAP + cia402.TPDO1_MAP:       # what the PDOs map is mappable
+        assert od[entry >> 16].pdo_mappable and len(od[entry >> 16]) == entry & 0xFF
+    for index in (0x605A, 0x605D, 0x6060, 0x6061, 0x6067, 0x607C, 0x6081, 0x6083, 0x6084,
+                  0x6085, 0x6098, 0x609A, 0x6502):
+        assert index in od, hex(index)
+    assert [od[0x6099][k].name for k in (1, 2)] == ["Speed during search for switch",
+                                                    "Speed during search for zero"]
+    assert od[0x6098].default == 35 and od[0x6502].default == 0x21

@@ -37,7 +37,8 @@ gives live values (``app_read``), takes writes (``app_write``, may raise
 Every RPDO received and every SDO write to ``logged`` objects is appended to
 ``received`` as ``Received(t, via, index, sub, value)`` with ``t`` from
 ``time.monotonic()`` (``via`` = "rpdo" or "sdo"; an RPDO gives one record per
-mapped object), for tests of what reached the device.
+mapped object; at least the latest 100,000 are kept), for tests of what
+reached the device.
 """
 
 from __future__ import annotations
@@ -60,6 +61,7 @@ ABORT_RANGE = 0x06090030
 ABORT_NOT_MAPPABLE = 0x06040041
 ABORT_PDO_LENGTH = 0x06040042
 EMCY_PDO_LENGTH = 0x8210
+RECEIVED_MAX = 100_000
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,8 @@ class Node301:
             if via == "rpdo" or (index, subindex) in self.logged:
                 self.received.append(Received(time.monotonic(), via, index, subindex,
                                               int(value)))
+                if len(self.received) > 2 * RECEIVED_MAX:     # a long run keeps the latest
+                    del self.received[:RECEIVED_MAX]
             self.app_write(index, subindex, int(value))
 
     # -- PDO parameter rules (CiA 301, the PDO parameter objects) -------------------

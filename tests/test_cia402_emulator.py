@@ -171,6 +171,26 @@ def test_synchronous_tpdo_every_nth_sync_and_rpdo_applied_at_sync(make):
     assert cia402.state_of(host.sdo(0x6041).raw) == cia402.READY_TO_SWITCH_ON
 
 
+def test_rpdo_cob_id_invalid_is_ignored_and_a_short_rpdo_is_an_emcy(make):
+    _emu, host = make()
+    host.sdo(0x1400, 1).raw = 0x80000201              # RPDO1 not valid
+    host.node.nmt.send_command(0x01)
+    time.sleep(0.02)
+    host.rpdo(0x06)
+    time.sleep(0.03)
+    assert cia402.state_of(host.sdo(0x6041).raw) == cia402.SWITCH_ON_DISABLED
+    host.sdo(0x1400, 1).raw = 0x201                   # valid again
+    t0 = time.monotonic()
+    host.net.send_message(0x201, b"\x06\x00\x00")      # 3 bytes for a 6-byte mapping
+    time.sleep(0.03)
+    assert cia402.state_of(host.sdo(0x6041).raw) == cia402.SWITCH_ON_DISABLED
+    emcy = host.seen(0x081, t0)
+    assert len(emcy) == 1 and int.from_bytes(emcy[0][1][:2], "little") == 0x8210
+    host.rpdo(0x06)
+    time.sleep(0.03)
+    assert cia402.state_of(host.sdo(0x6041).raw) == cia402.READY_TO_SWITCH_ON
+
+
 def test_mapping_rules_and_a_remapped_tpdo(make):
     _emu, host = make(DriveSettings(event_timer=10))
     with pytest.raises(SdoAbortedError) as e:      # mapping in use: sub 0 must be 0 first

@@ -453,9 +453,6 @@ class Cia402Gantry(TickingEmulator):
             d.boot()
         self._start_ticking("cia402-emulator")
 
-    def stop(self) -> None:
-        super().stop()
-
     # -- for tests --------------------------------------------------------------------
     def motion_commands(self, axis: str) -> list[Received]:
         """Every RPDO object and SDO write to 0x6040/0x607A the drive received."""

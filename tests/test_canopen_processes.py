@@ -150,3 +150,39 @@ async def test_stop_latch_across_processes_and_a_reboot_detected(drives, cell):
     with pytest.raises(DeviceFault, match=r"^gantry\.x: boot-up"):
         await g.pose()
     await g.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"    # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def test_drive_processes_end_with_the_process_that_started_them():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = ("import json, time\n"
+              "from drivers.emulators.standin import KinematicCell\n"
+              "from drivers.emulators.cia402_process import DriveProcesses\n"
+              "dp = DriveProcesses(KinematicCell(), nodes={'x': 1, 'y': 2}).start()\n"
+              "print(json.dumps(list(dp.pids.values()) + [dp._hub.proc.pid]), flush=True)\n"
+              "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                              text=True, cwd=root, env=os.environ | {"PYTHONPATH": str(root)})
+    try:
+        pids = json.loads(parent.stdout.readline())
+        assert len(pids) == 3 and all(_alive(p) for p in pids)
+    finally:
+        parent.kill()                       # SIGKILL: no clean-up runs in the parent
+        parent.wait()
+        parent.stdout.close()
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in pids)

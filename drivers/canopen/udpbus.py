@@ -150,9 +150,19 @@ def run_hub(conn) -> None:
     hub.serve_forever()
 
 
-if __name__ == "__main__":       # python -m drivers.canopen.udpbus: a hub process
+def _main() -> None:
+    """A hub process: prints {"port": N}, serves until its stdin closes (the
+    process that started it ended, however it ended)."""
     import json
+    import os
+    import sys
 
-    _hub = RelayHub(0)
-    print(json.dumps({"port": _hub.port}), flush=True)
-    _hub.serve_forever()
+    hub = RelayHub(0)
+    print(json.dumps({"port": hub.port}), flush=True)
+    threading.Thread(target=hub.serve_forever, daemon=True).start()
+    sys.stdin.read()
+    os._exit(0)
+
+
+if __name__ == "__main__":       # python -m drivers.canopen.udpbus
+    _main()

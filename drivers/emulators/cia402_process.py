@@ -18,6 +18,8 @@ cell, and the drivers stop them over CAN).
 stdin/stdout (one JSON object a line): faults for tests (``silence``,
 ``reboot``, ``inject_following_error``), object values (``value``) and
 the drive's record of received motion commands (``motion_commands``).
+Every child ends when its stdin closes, so none outlives the process that
+started it, however that one ended.
 """
 
 from __future__ import annotations
@@ -181,13 +183,13 @@ class DriveProcesses:
             child.end()
         self._drives.clear()
         if self._hub is not None:
-            self._hub.proc.terminate()
+            with contextlib.suppress(OSError):
+                self._hub.proc.stdin.close()          # the hub ends with its stdin
             try:
                 self._hub.proc.wait(3.0)
             except subprocess.TimeoutExpired:
                 self._hub.proc.kill()
                 self._hub.proc.wait(3.0)
-            self._hub.proc.stdin.close()
             self._hub.proc.stdout.close()
             self._hub = None
         if self.shared is not None:

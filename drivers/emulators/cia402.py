@@ -43,7 +43,8 @@ Written from the specifications, not from our driver:
     only the second leg); 20: from an active switch search negative at
     0x6099:1 until it falls, then positive at 0x6099:2 until it rises
     (from an inactive switch: only the second leg); homing acceleration
-    0x609A. The edge's position becomes 0x607C; no edge within
+    0x609A. The edge's position becomes 0x607C (latched exactly, as a
+    drive's capture input does; the axis stops past it); no edge within
     ``home_search`` m is a homing error (bit 13). Bits 10/12 as in the
     standard's table (attained + target reached = done). Before homing the
     position counts from an arbitrary power-up offset (an incremental
@@ -367,8 +368,9 @@ class Cia402Drive(Node301):
             self.homing.pop(0)
             if self.homing:
                 self._leg()
-            else:                                         # the edge: home position
-                self.zero = self.value(0x607C) - round(pos / self.scale)
+            else:                 # the edge, latched by the drive's capture input
+                edge = self.settings.home_switch
+                self.zero = self.value(0x607C) - round(edge / self.scale)
                 acc = max(1, self.value(0x609A)) * self.scale
                 self.world.gantry.stop_axis(self.axis, acc)
                 self._homed()

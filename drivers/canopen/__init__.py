@@ -2,6 +2,8 @@
 
 Used by the CANopen gantry and gripper drivers and by their emulators, so
 both sides read the same object dictionaries and the same bit layouts.
+``device``: the device side of CiA 301 (for emulated nodes); ``udpbus``: a
+CAN bus across processes on loopback (``interface = "udp_relay"``).
 """
 
 from __future__ import annotations

@@ -59,7 +59,16 @@ from dataclasses import dataclass
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen import AXIS_EDS, EMCY, HEARTBEAT, RPDO1, TPDO1, cia402, open_network
+from drivers.canopen import (
+    AXIS_EDS,
+    EMCY,
+    HEARTBEAT,
+    RPDO1,
+    TPDO1,
+    cia402,
+    open_network,
+    pdoconf,
+)
 from drivers.canopen.cia402 import PDO
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
@@ -469,45 +478,28 @@ class Canopen402Gantry(Gantry):
         a.target = a.pos
         a.configured = True
 
-    async def _configure_pdos(self, a: _Axis) -> None:
-        """CiA 301's order: PDO invalid, mapping count 0, entries, count, valid."""
+    def _pdos(self, a: _Axis) -> tuple[tuple[str, int, int, int, tuple[int, ...]], ...]:
         nid = a.cfg.node_id
-        for comm, mapping, cob, entries, tx in (
-                (0x1400, 0x1600, RPDO1 + nid, cia402.RPDO1_MAP, False),
-                (0x1800, 0x1A00, TPDO1 + nid, cia402.TPDO1_MAP, True)):
-            await self._write(a, comm, 0x80000000 | cob, 1)
-            await self._write(a, mapping, 0, 0)
-            for k, e in enumerate(entries, 1):
-                await self._write(a, mapping, e, k)
-            await self._write(a, mapping, len(entries), 0)
-            await self._write(a, comm, 255, 2)
-            if tx and self.tpdo_inhibit is not None:
-                await self._write(a, comm, round(self.tpdo_inhibit * 1e4), 3)
-            if tx and self.tpdo_event_timer is not None:
-                await self._write(a, comm, round(self.tpdo_event_timer * 1e3), 5)
-            await self._write(a, comm, cob, 1)
+        return (("RPDO1", 0x1400, 0x1600, RPDO1 + nid, cia402.RPDO1_MAP),
+                ("TPDO1", 0x1800, 0x1A00, TPDO1 + nid, cia402.TPDO1_MAP))
+
+    async def _configure_pdos(self, a: _Axis) -> None:
+        async def write(index: int, value: int, sub: int) -> None:
+            await self._write(a, index, value, sub)
+        for name, comm, mapping, cob, entries in self._pdos(a):
+            extra = {}
+            if name == "TPDO1" and self.tpdo_inhibit is not None:
+                extra[3] = round(self.tpdo_inhibit * 1e4)
+            if name == "TPDO1" and self.tpdo_event_timer is not None:
+                extra[5] = round(self.tpdo_event_timer * 1e3)
+            await pdoconf.configure(write, comm, mapping, cob, entries, extra)
 
     async def _verify_pdos(self, a: _Axis) -> None:
         """Refuse a drive whose PDOs are not what this driver relies on."""
-        nid = a.cfg.node_id
-        for comm, mapping, cob, entries, name in (
-                (0x1400, 0x1600, RPDO1 + nid, cia402.RPDO1_MAP, "RPDO1"),
-                (0x1800, 0x1A00, TPDO1 + nid, cia402.TPDO1_MAP, "TPDO1")):
-            got = await self._read(a, comm, 1)
-            if got != cob:
-                why = "not valid (bit 31)" if got & 0x80000000 else f"needs 0x{cob:03X}"
-                raise DeviceRefused(a.device, f"0x{comm:04X}:1 {name} COB-ID = 0x{got:08X}: "
-                                              f"{why}")
-            tt = await self._read(a, comm, 2)
-            if tt not in (254, 255):
-                raise DeviceRefused(a.device, f"0x{comm:04X}:2 {name} transmission type = {tt}:"
-                                              " needs 254 or 255 (event-driven)")
-            n = await self._read(a, mapping, 0)
-            got_map = tuple([await self._read(a, mapping, k) for k in range(1, n + 1)])
-            if got_map != entries:
-                raise DeviceRefused(a.device, f"0x{mapping:04X} {name} mapping = "
-                                              f"{[f'0x{v:08X}' for v in got_map]}: needs "
-                                              f"{[f'0x{v:08X}' for v in entries]}")
+        async def read(index: int, sub: int) -> int:
+            return await self._read(a, index, sub)
+        for name, comm, mapping, cob, entries in self._pdos(a):
+            await pdoconf.verify(read, a.device, name, comm, mapping, cob, entries)
         if self.tpdo_event_timer is not None:
             et = await self._read(a, 0x1800, 5)
             if et != round(self.tpdo_event_timer * 1e3):

@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1, open_network
+from drivers.canopen import HEARTBEAT, IO_EDS, RPDO1, TPDO1, open_network, pdoconf
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
 from drivers.gripper.base import Gripper
@@ -128,39 +128,23 @@ class Canopen401Gripper(Gripper):
         await self._poll_sensor()
         self._state, self._detail = HealthState.OK, f"node {self.node_id} on {self.bus['channel']}"
 
-    async def _configure_pdos(self) -> None:
+    def _pdos(self) -> tuple[tuple[str, int, int, int, tuple[int, ...]], ...]:
         nid = self.node_id
-        for comm, mapping, cob, entry in ((0x1400, 0x1600, RPDO1 + nid, RPDO_MAP),
-                                          (0x1800, 0x1A00, TPDO1 + nid, TPDO_MAP)):
-            await self._write(comm, 0x80000000 | cob, 1)
-            await self._write(mapping, 0, 0)
-            await self._write(mapping, entry, 1)
-            await self._write(mapping, 1, 0)
-            await self._write(comm, 255, 2)
-            if comm == 0x1800 and self.tpdo_event_timer is not None:
-                await self._write(comm, round(self.tpdo_event_timer * 1e3), 5)
-            await self._write(comm, cob, 1)
+        return (("RPDO1", 0x1400, 0x1600, RPDO1 + nid, (RPDO_MAP,)),
+                ("TPDO1", 0x1800, 0x1A00, TPDO1 + nid, (TPDO_MAP,)))
+
+    async def _configure_pdos(self) -> None:
+        for name, comm, mapping, cob, entries in self._pdos():
+            extra = {}
+            if name == "TPDO1" and self.tpdo_event_timer is not None:
+                extra[5] = round(self.tpdo_event_timer * 1e3)
+            await pdoconf.configure(self._write, comm, mapping, cob, entries, extra)
         await self._write(0x6426, self.sensor_delta, 1)
         await self._write(0x6423, 1)
 
     async def _verify_pdos(self) -> None:
-        nid = self.node_id
-        for comm, mapping, cob, entry, name in ((0x1400, 0x1600, RPDO1 + nid, RPDO_MAP, "RPDO1"),
-                                                (0x1800, 0x1A00, TPDO1 + nid, TPDO_MAP, "TPDO1")):
-            got = await self._read(comm, 1)
-            if got != cob:
-                raise DeviceRefused(self.name, f"0x{comm:04X}:1 {name} COB-ID = 0x{got:08X}: "
-                                               f"needs 0x{cob:03X}, valid")
-            tt = await self._read(comm, 2)
-            if tt not in (254, 255):
-                raise DeviceRefused(self.name, f"0x{comm:04X}:2 {name} transmission type = "
-                                               f"{tt}: needs 254 or 255 (event-driven)")
-            n = await self._read(mapping, 0)
-            got_map = [await self._read(mapping, k) for k in range(1, n + 1)]
-            if got_map != [entry]:
-                raise DeviceRefused(self.name, f"0x{mapping:04X} {name} mapping = "
-                                               f"{[f'0x{v:08X}' for v in got_map]}: needs "
-                                               f"['0x{entry:08X}']")
+        for name, comm, mapping, cob, entries in self._pdos():
+            await pdoconf.verify(self._read, self.name, name, comm, mapping, cob, entries)
         if not await self._read(0x6423) and not await self._read(0x1800, 5):
             raise DeviceRefused(self.name, "0x6423 analogue input interrupt enable = FALSE and "
                                            "0x1800:5 event timer = 0: the sensor is never sent")

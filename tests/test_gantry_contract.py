@@ -58,7 +58,37 @@ async def grbl_backend():
             emu.stop()
 
 
-BACKENDS = {"sim": sim_backend, "grbl": grbl_backend}
+@contextlib.asynccontextmanager
+async def cia402_backend():
+    from drivers.canopen.cia402 import CW_HALT
+    from drivers.emulators.cia402 import Cia402Gantry, DriveSettings
+    from drivers.gantry.canopen402 import Canopen402Gantry
+
+    cell = KinematicCell()
+    cell.gantry.position.update({"x": 0.4, "y": 0.2, "z": 0.1, "yaw": 0.5})
+    channel = f"zp-contract-{next(_n)}-{id(cell)}"
+    with running(cell):
+        emu = Cia402Gantry(cell, channel=channel, settings=DriveSettings(event_timer=0))
+        emu.start()
+        g = Canopen402Gantry(interface="virtual", channel=channel, sdo_timeout=0.2,
+                             travel=TRAVEL)
+
+        def sent() -> int:        # set-points and enables; the stop's halt is not motion
+            n = 0
+            for ax in ("x", "y", "z", "yaw"):
+                n += sum(1 for r in emu.motion_commands(ax)
+                         if r.index == 0x6040 and not r.value & CW_HALT)
+            return n
+
+        try:
+            await g.connect()
+            yield g, sent
+        finally:
+            await g.close()
+            emu.stop()
+
+
+BACKENDS = {"sim": sim_backend, "grbl": grbl_backend, "cia402": cia402_backend}
 
 
 @pytest.fixture(params=sorted(BACKENDS))

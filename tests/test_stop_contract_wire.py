@@ -9,6 +9,7 @@ commands) until a reset, and the reset itself sends none.
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 
 import pytest
@@ -22,31 +23,45 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(600)
 
 
-def plc_motion(emu) -> int:
-    return sum(1 for w in emu.writes if w.register in ("run_request", "gripper_cmd")
-               or (w.register == "command" and w.value & 1))
-
-
-def counter(devices):
-    """A function counting every motion command the emulators have received."""
+def motion_since(devices, t0: float) -> list:
+    """Every motion command the emulators received after ``t0`` (monotonic s),
+    the stop's own halt excepted: GRBL motion lines; CiA 402 RPDOs and SDO writes
+    of 0x6040/0x607A whose controlword is not a halt; PLC belt-run requests,
+    command writes with the run bit and gripper commands."""
+    from drivers.canopen.cia402 import CW_HALT
     from drivers.emulators.grbl import GrblEmulator
     from drivers.emulators.modbus_plc import ModbusPlcEmulator
 
-    parts = []
+    out: list = []
+    seen = 0
     for emu in devices.emulators:
         if isinstance(emu, GrblEmulator):
-            parts.append(lambda e=emu: len(e.motion_lines))
+            seen += 1
+            out += [r for r in emu.motion_lines if r.t > t0]
         elif isinstance(emu, ModbusPlcEmulator):
-            parts.append(lambda e=emu: plc_motion(e))
-        elif hasattr(emu, "motion_writes"):
-            parts.append(lambda e=emu: len(e.motion_writes()))
-    assert len(parts) >= 2, f"no emulator counts motion: {devices.emulators}"
-    return lambda: sum(p() for p in parts)
+            seen += 1
+            out += [w for w in emu.writes if w.t > t0 and (
+                w.register in ("run_request", "gripper_cmd")
+                or (w.register == "command" and w.value & 1))]
+        elif hasattr(emu, "motion_commands"):
+            seen += 1
+            for ax in ("x", "y", "z", "yaw"):
+                halt = False
+                for r in emu.motion_commands(ax):
+                    if r.index == 0x6040:
+                        halt = bool(r.value & CW_HALT)
+                    if r.t > t0 and not halt:
+                        out.append((ax, r))
+    assert seen >= 2, f"no emulator records motion: {devices.emulators}"
+    return out
 
 
 CONFIGS = {
+    # looser silence limits for a loaded 2-core CI box (detection is measured per driver)
     "grbl": ("sim-wire-grbl.toml", {
         "gantry": {"options": {"lost_after": 2.0, "reply_timeout": 2.0, "stop_margin": 1.0}}}),
+    "canopen": ("sim-wire.toml", {
+        "gantry": {"options": {"lost_max": 2.0, "drive_heartbeat": 0.5, "deadman": 2.0}}}),
 }
 
 
@@ -75,14 +90,13 @@ def test_safe_stop_in_every_phase_sends_nothing_after_it(tmp_path, name):
         run = asyncio.create_task(sup.run())
         await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 180)
         assert sup.state.label == "idle", sup.fault
-        sent = counter(sup.devices)
         loop = asyncio.get_running_loop()
         for phase in PICK_PHASES:
-            at_fault: list[int] = []
+            at_fault: list[float] = []
 
             def listener(t, a=at_fault):
                 if t.request == "fault":
-                    a.append(sent())
+                    a.append(time.monotonic())
 
             sup.state.listeners.append(listener)
             armed = [True]
@@ -98,11 +112,10 @@ def test_safe_stop_in_every_phase_sends_nothing_after_it(tmp_path, name):
             await _until(lambda a=at_fault: a, f"the fault in {phase.value}", 300)
             await _until(lambda: sup._job_task is None, "the job to end")
             await asyncio.sleep(2.0)                        # wall time: the devices run on
-            assert sent() == at_fault[0], f"{sent() - at_fault[0]} commands after the " \
-                                          f"stop in {phase.value}"
             await sup.rpc_estop_reset()
             await asyncio.sleep(0.5)
-            assert sent() == at_fault[0], f"the reset after {phase.value} moved something"
+            after = motion_since(sup.devices, at_fault[0])
+            assert after == [], f"after the stop in {phase.value} (or its reset): {after[:5]}"
             sup.state.listeners.remove(listener)
         sup.request_stop()
         assert await run == 0

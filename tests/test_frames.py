@@ -101,7 +101,10 @@ def test_frames_of_another_size_than_the_calibration_file_says_are_never_planned
     async def main():
         sup, world = kinematic_supervisor(tmp_path, frames={"fault_after": 4})
         sup.cfg.cell.state_dir.mkdir(parents=True)
-        ProjectiveCalibration(matrix=np.eye(4), rms=0.0, max_residual=0.0,
+        # a map whose 64 x 48 image covers the 1.5 x 1.0 m grid: x = 1.5 u / 64,
+        # y = v / 48, z = 1 - 1/z' (the belt at 1 m)
+        m = np.array([[1.5 / 64, 0, 0, 0], [0, 1 / 48, 0, 0], [0, 0, -1, 1], [0, 0, 0, 1]])
+        ProjectiveCalibration(matrix=m, rms=0.0, max_residual=0.0,
                               image_size=(48, 64)).save(sup.cfg.calibration_path)
         run = await _up(sup)
         assert sup.picker.frame_limits.shape == (48, 64)

@@ -34,7 +34,8 @@ def _env_dir(var: str, default: str) -> Path:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # numbers must be finite: inf and nan are refused for every float key
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class CellConfig(_Strict):
@@ -172,6 +173,43 @@ class PickingConfig(_Strict):
     """Add the unknown-mask slices as features (the paper's shadow fix)."""
 
 
+class FramesConfig(_Strict):
+    """The check every depth frame passes before it is planned on
+    (``zenpickd.perception.frames``): readings outside [min_range, max_range] m
+    are invalid; a frame with less than ``min_valid`` valid pixels, or of another
+    size than the calibration's, is refused (no plan, no attempt stored);
+    ``fault_after`` refused frames in a row are a safe stop."""
+
+    min_range: float = Field(default=0.4, gt=0.0)
+    max_range: float = Field(default=4.0, gt=0.0, lt=100.0)
+    min_valid: float = Field(default=0.3, gt=0.0, le=1.0)
+    fault_after: int = Field(default=50, ge=1)
+
+    @model_validator(mode="after")
+    def _range(self) -> FramesConfig:
+        if not self.min_range < self.max_range:
+            raise ValueError(f"frames.min_range {self.min_range} must be < frames.max_range "
+                             f"{self.max_range}")
+        return self
+
+
+class DiskConfig(_Strict):
+    """Free space on the state directory's file system (bytes): below ``warn_free``
+    status warns; below ``pause_free`` picking pauses at its next safe point and
+    will not start or resume, before the attempt store can fail."""
+
+    warn_free: int = Field(default=2 * 1024**3, ge=0)
+    pause_free: int = Field(default=512 * 1024**2, ge=0)
+    period: float = Field(default=10.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _order(self) -> DiskConfig:
+        if self.pause_free > self.warn_free:
+            raise ValueError(f"disk.pause_free {self.pause_free} must be <= disk.warn_free "
+                             f"{self.warn_free}")
+        return self
+
+
 class LearningConfig(_Strict):
     schedule: Literal["interval", "every-n", "never"] = "interval"
     interval: float = Field(default=10.0, gt=0.0)
@@ -249,6 +287,8 @@ class Config(_Strict):
     sim: SimConfig = Field(default_factory=SimConfig)
     picking: PickingConfig = Field(default_factory=PickingConfig)
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    frames: FramesConfig = Field(default_factory=FramesConfig)
+    disk: DiskConfig = Field(default_factory=DiskConfig)
     learning: LearningConfig = Field(default_factory=LearningConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
@@ -259,8 +299,10 @@ class Config(_Strict):
         g = self.gripper_geometry
         if g.max_opening >= 2 * g.finger_length:
             raise ValueError(
-                f"gripper_geometry.max_opening={g.max_opening} must be < 2*finger_length"
+                f"gripper_geometry.max_opening = {g.max_opening}: must be < 2 x "
+                f"gripper_geometry.finger_length = {2 * g.finger_length}"
             )
+        _check_geometry(self)
         return self
 
     def calibration_volume(self) -> dict[str, tuple[float, float]]:
@@ -292,6 +334,36 @@ class Config(_Strict):
         return self.cell.state_dir / "models"
 
 
+def _check_geometry(cfg: Config) -> None:
+    """Every pose the daemon will command from config lies inside the gantry's
+    travel, and the grid lies under it; ValueError naming the key and the limit."""
+    tr, gc = cfg.gantry.travel, cfg.gantry
+
+    def inside(key: str, axis: str, v: float) -> None:
+        lo, hi = getattr(tr, axis)
+        if not lo <= v <= hi:
+            raise ValueError(f"{key} = {v:g}: outside gantry.travel.{axis} [{lo:g}, {hi:g}]")
+
+    for key in ("chute", "park"):
+        for axis, v in zip(("x", "y", "z"), getattr(gc, key), strict=True):
+            inside(f"gantry.{key}.{axis}", axis, v)
+    inside("gantry.safe_z", "z", gc.safe_z)
+    inside("picking.lift_height", "z", cfg.picking.lift_height)
+    gr = cfg.grid
+    for axis, lo, n in (("x", gr.x0, gr.nx), ("y", gr.y0, gr.ny)):
+        hi = lo + n * gr.cell
+        t = getattr(tr, axis)
+        if lo < t[0] - 1e-9 or hi > t[1] + 1e-9:
+            raise ValueError(f"grid: {axis} from {lo:g} to {hi:g} m is not under "
+                             f"gantry.travel.{axis} [{t[0]:g}, {t[1]:g}]")
+    for key, (lo, hi) in cfg.calibration_volume().items():
+        axis = key[0]
+        if not lo < hi:
+            raise ValueError(f"calibration.{key} = [{lo:g}, {hi:g}]: need min < max")
+        inside(f"calibration.{key}[0]", axis, lo)
+        inside(f"calibration.{key}[1]", axis, hi)
+
+
 def _describe(err: ValidationError, data: dict) -> str:
     lines = []
     for e in err.errors():
@@ -299,8 +371,10 @@ def _describe(err: ValidationError, data: dict) -> str:
         value = e.get("input")
         if e["type"] == "extra_forbidden":
             lines.append(f"unknown key {loc!r} (value {value!r})")
+        elif not loc:      # a rule across keys: its message names them (not the whole config)
+            lines.append(str(e["msg"]).removeprefix("Value error, "))
         else:
-            lines.append(f"{loc or '<root>'} = {value!r}: {e['msg']}")
+            lines.append(f"{loc} = {value!r}: {e['msg']}")
     return "; ".join(lines)
 
 

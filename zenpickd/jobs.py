@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.errors import DeviceFault
 from drivers.gantry.base import Pose
 from zenpickd.logs import get_logger
 from zenpickd.picking import PickResult
@@ -97,6 +98,15 @@ class PickingJob:
                 fn(sup, res)
             except Exception:
                 log.exception("observer_failed")
+        n_bad = sup.stats.frame(res.bad_frame, res.reason)
+        if res.bad_frame:
+            log.warning("bad_frame", reason=res.reason, in_a_row=n_bad)
+            if n_bad >= sup.cfg.frames.fault_after:
+                raise DeviceFault(sup.devices.camera.name,
+                                  f"{n_bad} bad depth frames in a row: {res.reason}")
+            # never advance the belt unseen: wait for a good frame
+            await sup.devices.clock.sleep(sup.cfg.picking.empty_wait)
+            return
         if not res.attempted:
             log.info("nothing_to_pick", reason=res.reason, mode=sup.mode)
             if sup.mode == "clean":
@@ -141,6 +151,7 @@ async def calibrate_job(sup, points: int):
     """Calibrate in the configured volume with the background taken parked;
     returns the fit (saved and in use)."""
     from zenpickd.calibrate import run_calibration
+    from zenpickd.calibration import CalibrationError
 
     cfg, d = sup.cfg, sup.devices
     px, py, pz = cfg.gantry.park
@@ -149,6 +160,9 @@ async def calibrate_job(sup, points: int):
         out_path=cfg.calibration_path, park=Pose(px, py, pz, 0.0),
         radius=cfg.calibration.sphere_radius, timeout=cfg.picking.phase_timeout,
         fit_in=sup.in_executor, **cfg.calibration_volume())
+    why = sup.grid_out_of_view(cal)
+    if why:
+        raise CalibrationError(f"calibrated (saved to {cfg.calibration_path}), but {why}")
     sup.calibration = cal
     await sup.build_planner()
     log.info("calibrated", rms_m=cal.rms, max_residual_m=cal.max_residual)

@@ -32,7 +32,7 @@ from drivers.gripper.geometry import FingerGeometry
 from drivers.health import Health, HealthState
 from zenpickd import jobs, safety
 from zenpickd.belt import MODES, Belt
-from zenpickd.config import MAX_CAL_POINTS, MIN_CAL_POINTS, Config
+from zenpickd.config import MAX_CAL_POINTS, MIN_CAL_POINTS, Config, ConfigError
 from zenpickd.control import INVALID_PARAMS, REFUSED, ControlServer, RpcError
 from zenpickd.logs import get_logger
 from zenpickd.notify import Notifier
@@ -42,6 +42,11 @@ from zenpickd.stats import PickStats
 from zenpickd.wiring import Devices, build_devices, limits_of, stop_emulators
 
 log = get_logger("zenpickd.supervisor")
+
+class StartupError(Exception):
+    """The daemon cannot start with this config, directory or backend: it exits 2
+    with this one line (not a fault to wait in: nothing a reset could fix)."""
+
 
 #: Request -> control method name (``zenpickctl`` subcommands map 1:1).
 METHODS = ("status", "start", "stop", "pause", "resume", "calibrate", "home", "estop_reset",
@@ -81,6 +86,7 @@ class Supervisor:
         """File for the trainer subprocess's logs (None: inherit ours)."""
         self.rng = np.random.default_rng(cfg.picking.seed)
         self.feature_schema: int | None = None
+        self.disk: safety.DiskGuard | None = None
         self.loop_health = safety.LoopHealth(self.notifier, self._status_line,
                                              lag_warn=cfg.watchdog.lag_warn,
                                              lag_fault=cfg.watchdog.lag_fault)
@@ -113,22 +119,51 @@ class Supervisor:
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self.request_stop, sig.name)
-        self.cfg.cell.state_dir.mkdir(parents=True, exist_ok=True)
         log.info("starting", config_cell=self.cfg.cell.name, pid=os.getpid(),
                  state_dir=str(self.cfg.cell.state_dir))
-        await self._open_store()
-        await self.control.start()
-        self._spawn(self.loop_health.run(), "loop_health")
-        if self.progress:
-            self._spawn(self._progress(), "progress")
         try:
-            await self._bring_up()
-        except Exception as err:
-            log.exception("bring_up_failed", error=str(err))
-            await self.safe_stop(f"bring-up failed: {err}")
+            await self._open_files()
+            self._spawn(self.loop_health.run(), "loop_health")
+            if self.progress:
+                self._spawn(self._progress(), "progress")
+            try:
+                await self._bring_up()
+            except StartupError:
+                raise
+            except Exception as err:
+                log.exception("bring_up_failed", error=str(err))
+                await self.safe_stop(f"bring-up failed: {err}")
+        except StartupError as err:
+            log.error("cannot_start", reason=str(err))
+            print(f"zenpickd: cannot start: {err}", file=sys.stderr)
+            self.exit_code = 2
+            self.request_stop("cannot start")
         await self._stop.wait()
         await self._shutdown()
         return self.exit_code
+
+    async def _open_files(self) -> None:
+        """State directory, attempt store, control socket: StartupError naming the
+        path when one cannot be used."""
+        from zenpickd.learning.store import StoreError
+
+        cfg = self.cfg
+        for what, d in (("cell.state_dir", cfg.cell.state_dir),
+                        ("control socket directory", cfg.socket_path.parent)):
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise StartupError(f"{what} {d}: {err.strerror or err}") from None
+            if not os.access(d, os.W_OK | os.X_OK):
+                raise StartupError(f"{what} {d}: not writable by uid {os.getuid()}")
+        try:
+            await self._open_store()
+        except (StoreError, OSError) as err:
+            raise StartupError(f"attempt store {cfg.db_path}: {err}") from None
+        try:
+            await self.control.start()
+        except OSError as err:
+            raise StartupError(f"control socket {cfg.socket_path}: {err}") from None
 
     def request_stop(self, why: str = "request") -> None:
         if not self._stop.is_set():
@@ -183,8 +218,11 @@ class Supervisor:
         from zenpickd.training import Training
 
         if self.devices is None:
-            self.devices = await asyncio.get_running_loop().run_in_executor(
-                None, build_devices, cfg)
+            try:
+                self.devices = await asyncio.get_running_loop().run_in_executor(
+                    None, build_devices, cfg)
+            except ConfigError as err:
+                raise StartupError(str(err)) from None
         d = self.devices
         for name, dev in d.items():
             await self._connect_with_backoff(name, dev)
@@ -192,6 +230,11 @@ class Supervisor:
         self._spawn(safety.plc_heartbeat(d.plc, self.safe_stop, in_fault=in_fault),
                     "plc_heartbeat")
         self._spawn(safety.estop_monitor(d.plc, self.safe_stop, in_fault=in_fault), "estop")
+        dc = cfg.disk
+        self.disk = safety.DiskGuard(cfg.cell.state_dir, dc.warn_free, dc.pause_free, dc.period,
+                                     self._disk_low)
+        self.disk.check()
+        self._spawn(self.disk.run(), "disk")
         await d.plc.belt_halt()
         self.belt = Belt(d.plc, d.clock, cfg.picking.belt_speed, cfg.picking.clean_advance)
         fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
@@ -250,6 +293,20 @@ class Supervisor:
                                np.random.default_rng(0))
         log.info("planner_ready", warmup_s=round(time.perf_counter() - t0, 3))
 
+    def grid_out_of_view(self, cal) -> str:
+        """Why ``[grid]`` is unusable with calibration ``cal`` (less than half of its
+        belt area in the camera's image), or "" when it is fine or cannot be told."""
+        from zenpickd.calibration import share_in_view
+        from zenpickd.perception.grid import Grid
+
+        if cal is None or cal.image_size is None:
+            return ""
+        share = share_in_view(cal, Grid(**self.cfg.grid.model_dump()).extent, cal.image_size)
+        if share >= 0.5:
+            return ""
+        return (f"grid: only {100 * share:.0f} % of the grid's belt area (grid.x0, y0, nx, ny,"
+                f" cell) is in the camera's view; fix [grid] or the camera")
+
     def _make_planner(self) -> None:
         from zenpickd.gripper import GripperModel
         from zenpickd.perception.features import FeatureConfig
@@ -272,11 +329,21 @@ class Supervisor:
             lift_height=p.lift_height, chute=tuple(cfg.gantry.chute),
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
             release_dwell=p.release_dwell)
+        from zenpickd.perception.frames import FrameLimits
+
+        f = cfg.frames
+        shape = getattr(self.calibration, "image_size", None)
+        if self.calibration is not None and shape is None:
+            log.warning("calibration_without_image_size", path=str(cfg.calibration_path),
+                        hint="written by an older version: frames are not checked against "
+                             "its size; re-calibrate")
         d = self.devices
         self.picker = Picker(camera=d.camera, gantry=d.gantry, gripper=d.gripper, plc=d.plc,
                              clock=d.clock, planner=self.planner, model_slot=self.training,
                              geometry=self.geometry, limits=limits_of(cfg), settings=settings,
-                             rng=self.rng, executor=self._perception_pool)
+                             rng=self.rng, executor=self._perception_pool,
+                             frame_limits=FrameLimits(f.min_range, f.max_range, f.min_valid,
+                                                      shape))
 
     async def _load_calibration(self) -> None:
         from zenpickd.calibration import CalibrationError, ProjectiveCalibration
@@ -287,10 +354,14 @@ class Supervisor:
             return
         if path.exists():
             try:
-                self.calibration = ProjectiveCalibration.load(path)
+                cal = ProjectiveCalibration.load(path)
             except (CalibrationError, ValueError, OSError) as err:
                 log.error("calibration_unusable", path=str(path), error=str(err))
                 return
+            why = self.grid_out_of_view(cal)
+            if why:
+                raise StartupError(f"{why} (calibration {path})")
+            self.calibration = cal
         await self.build_planner()
         log.info("calibration_loaded", path=str(path),
                  rms_m=getattr(self.calibration, "rms", None))
@@ -382,6 +453,13 @@ class Supervisor:
                  new=f"{t.new[0].value}/{t.new[1].value}", request=t.request,
                  detail=t.detail or None)
 
+    def _check(self, request: str) -> None:
+        """RpcError(REFUSED) with the table's reason unless ``request`` is allowed now."""
+        try:
+            self.state.check(request)
+        except Refused as err:
+            raise RpcError(REFUSED, str(err)) from None
+
     def _request(self, request: str, detail: str = ""):
         try:
             return self.state.apply(request, detail)
@@ -449,6 +527,20 @@ class Supervisor:
                 with contextlib.suppress(Exception):
                     await asyncio.wait_for(dev.halt(), 3.0)
 
+    async def _disk_low(self, why: str) -> None:
+        """Free space ran low: pause picking at its next safe point (cleanly, before
+        the store can fail)."""
+        if self.state.allowed("pause") and self.state.job is Job.PICKING:
+            self.state.apply("pause", why)
+            if self._picking is not None:
+                self._picking.wake()
+
+    def _refuse_if_disk_low(self, what: str) -> None:
+        if self.disk is not None:
+            self.disk.check()
+            if self.disk.low:
+                raise RpcError(REFUSED, f"{what} refused: {self.disk.warning}")
+
     async def record(self, res, label: int) -> int:
         att = jobs.attempt_of(res, label, self.feature_schema, self.devices.clock.now(),
                               self.mode)
@@ -472,6 +564,10 @@ class Supervisor:
                 latch = getattr(dev, "latch", None)
                 if latch is not None:
                     drivers[name]["latched"] = latch.reason
+            bad = self.stats.bad_frames_in_a_row
+            if bad and drivers.get("camera", {}).get("state") == HealthState.OK.value:
+                drivers["camera"] = Health(HealthState.DEGRADED, f"{bad} bad frames in a row: "
+                                           f"{self.stats.last_bad_frame}").as_dict()
         g = self.devices.gantry if self.devices is not None else None
         tr = self.training
         return {
@@ -487,13 +583,16 @@ class Supervisor:
             "calibrated": self.planner is not None,
             "clock_s": self.devices.clock.now() if self.devices else None,
             "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
+            "disk": None if self.disk is None else {"free_bytes": self.disk.free,
+                                                    "warning": self.disk.warning},
         }
 
     async def rpc_start(self) -> dict:
         if self.state.machine is Machine.FAULT:
             await self.rpc_estop_reset()
         st = self.state
-        st.check("start")
+        self._check("start")
+        self._refuse_if_disk_low("start")
         if self.planner is None:
             raise RpcError(REFUSED, "not calibrated: run `zenpickctl calibrate` first")
         if st.job is Job.PICKING:
@@ -545,6 +644,8 @@ class Supervisor:
         return out
 
     async def rpc_resume(self) -> dict:
+        self._check("resume")
+        self._refuse_if_disk_low("resume")
         self._request("resume")
         if self._picking is not None:
             self._picking.wake()
@@ -561,7 +662,7 @@ class Supervisor:
         """Leave FAULT after the checks: e-stop released, faulted devices reset,
         latches released. Moves nothing."""
         st = self.state
-        st.check("estop_reset")
+        self._check("estop_reset")
         if st.machine is not Machine.FAULT:
             return {"state": st.label}
         if self.devices is None:

@@ -411,9 +411,12 @@ def pipelined(path: str, n: int, give_up: float) -> Tally:
                 t.closed_by_daemon = 1
                 break
     if t.closed_by_daemon and blocked_at:
-        t.note = f"closed {time.monotonic() - blocked_at:.1f} s after its buffers filled"
-    elif not t.closed_by_daemon:
-        t.note = "not closed"
+        t.note = (f"closed {time.monotonic() - blocked_at:.1f} s after its buffers filled, "
+                  f"{t.sent} of {n} sent")
+    elif t.closed_by_daemon:
+        t.note = f"closed after all {n} were sent"
+    else:
+        t.note = f"not closed ({t.sent} of {n} sent)"
     return t
 
 

@@ -162,7 +162,7 @@ class Supervisor:
             raise StartupError(f"attempt store {cfg.db_path}: {err}") from None
         try:
             await self.control.start()
-        except OSError as err:
+        except (OSError, ValueError) as err:       # ValueError: a path AF_UNIX cannot take
             raise StartupError(f"control socket {cfg.socket_path}: {err}") from None
 
     def request_stop(self, why: str = "request") -> None:

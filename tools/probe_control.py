@@ -151,14 +151,27 @@ def start_daemon(workdir: Path, sets: list[str] = (), nofile: int | None = 1024)
 
 
 # -- client sockets --------------------------------------------------------------------------
+#: After this many connects in a row fail, the daemon counts as no longer accepting:
+#: the rest of the attack's connections are not tried (each would wait its timeout).
+GIVE_UP_AFTER = 20
+_failed_in_a_row: Counter = Counter()
+
+
+def unreachable(path: str | Path) -> bool:
+    return _failed_in_a_row[str(path)] >= GIVE_UP_AFTER
+
+
 def connect(path: str | Path, timeout: float = 5.0) -> socket.socket | None:
     """A connected socket (waiting while the daemon's backlog is full), or None."""
+    if unreachable(path):
+        return None
     deadline = time.monotonic() + timeout
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     while True:
         try:
             s.connect(str(path))
+            _failed_in_a_row[str(path)] = 0
             return s
         except BlockingIOError:
             if time.monotonic() > deadline:
@@ -167,6 +180,7 @@ def connect(path: str | Path, timeout: float = 5.0) -> socket.socket | None:
         except OSError:
             break
     s.close()
+    _failed_in_a_row[str(path)] += 1
     return None
 
 
@@ -475,10 +489,13 @@ def baseline_fds(pid: int, seconds: float = 1.0) -> int:
 def settle_fds(pid: int, baseline: int, timeout: float) -> tuple[int, bool]:
     """Wait until the daemon's open files are back to ``baseline``; (count, back)."""
     t0 = time.monotonic()
-    n = fd_count(pid)
-    while n > baseline and time.monotonic() - t0 < timeout:
-        time.sleep(0.1)
+    try:
         n = fd_count(pid)
+        while n > baseline and time.monotonic() - t0 < timeout:
+            time.sleep(0.1)
+            n = fd_count(pid)
+    except OSError:                              # the daemon is gone
+        return -1, False
     return n, n <= baseline
 
 
@@ -518,7 +535,16 @@ def probe(path: str, pid: int, log: Path | None, counts: dict[str, int], seed: i
     from zenpickd.control import ControlClient
 
     client = ControlClient(path, timeout=30.0)
-    before = client.call("status")
+
+    def status() -> dict:
+        try:
+            return client.call("status")
+        except Exception as err:
+            return {"state": None, "picks": None, "fault": None,
+                    "error": f"{type(err).__name__}: {err}"}
+
+    _failed_in_a_row[str(path)] = 0
+    before = status()
     fd0, rss0 = baseline_fds(pid), rss_kb(pid)
     log0 = log.stat().st_size if log else None
     watch = Watch(path, pid)
@@ -529,8 +555,11 @@ def probe(path: str, pid: int, log: Path | None, counts: dict[str, int], seed: i
     watch.stop()
     fd1, fd_back = settle_fds(pid, fd0, settle)
     time.sleep(2.0)                              # picking goes on after the attack
-    after = client.call("status")
-    rss1 = rss_kb(pid)
+    after = status()
+    try:
+        rss1 = rss_kb(pid)
+    except OSError:
+        rss1 = -1
     log_bytes, non_json = None, None
     if log:
         with open(log, "rb") as f:
@@ -560,10 +589,13 @@ def probe(path: str, pid: int, log: Path | None, counts: dict[str, int], seed: i
                    "median_latency_s": round(statistics.median(lat), 4) if lat else None},
         "fd": {"before": fd0, "peak": watch.fd_peak, "after": fd1, "back": fd_back},
         "rss_kb": {"before": rss0, "after": rss1,
-                   "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2) if rss0 > 0 else None},
+                   "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2)
+                   if rss0 > 0 and rss1 > 0 else None},
         "log_bytes": log_bytes, "log_lines_not_json": non_json,
         "picks": {"before": before["picks"], "after": after["picks"]},
         "state_after": after["state"], "fault": after.get("fault"),
+        "status_after_error": after.get("error"),
+        "stopped_accepting": unreachable(path),
         "attack_s": round(took, 1),
     }
 
@@ -572,7 +604,9 @@ def held(fig: dict) -> dict[str, bool]:
     """The checks that say the daemon held."""
     return {
         "still_picking": fig["state_after"] == "picking" and not fig["fault"],
-        "picked_on": fig["picks"]["after"] > fig["picks"]["before"],
+        "picked_on": None not in fig["picks"].values()
+        and fig["picks"]["after"] > fig["picks"]["before"],
+        "kept_accepting": not fig["stopped_accepting"],
         "status_answered": not fig["status"]["failed"] and fig["status"]["calls"] > 0,
         "fds_back": fig["fd"]["back"],
         "log_all_json": fig["log_lines_not_json"] in (None, 0),
@@ -596,8 +630,12 @@ def table(fig: dict) -> str:
         f"RSS: {rss['before']} kB before, {rss['after']} kB after ({rss['growth_pct']} %)",
         f"log: {fig['log_bytes']} bytes written, {fig['log_lines_not_json']} lines not JSON",
         f"picks: {fig['picks']['before']} -> {fig['picks']['after']}; state "
-        f"{fig['state_after']}" + (f"; fault {fig['fault']}" if fig["fault"] else ""),
+        f"{fig['state_after']}" + (f"; fault {fig['fault']}" if fig["fault"] else "")
+        + (f"; status after: {fig['status_after_error']}" if fig["status_after_error"] else ""),
     ]
+    if fig["stopped_accepting"]:
+        rows.append(f"the daemon stopped accepting ({GIVE_UP_AFTER} connects in a row failed); "
+                    "the rest was not sent")
     return "\n".join(rows)
 
 

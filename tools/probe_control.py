@@ -99,14 +99,16 @@ class Daemon:
 
         return ControlClient(self.sock, timeout=timeout).call("status")
 
-    def wait_picking(self, timeout: float = 900.0) -> dict:
+    def wait_picking(self, timeout: float = 900.0, picks: int = 1) -> dict:
+        """Wait until it is picking with ``picks`` attempts made (a warm daemon:
+        its RSS no longer grows by itself once a model has been swapped in)."""
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"zenpickd exited ({self.proc.returncode}); see {self.log}")
             with contextlib.suppress(OSError, ValueError):
                 st = self.status()
-                if st["state"] == "picking" and st["picks"] >= 1:
+                if st["state"] == "picking" and st["picks"] >= picks:
                     return st
                 if st["machine"] == "fault":
                     raise RuntimeError(f"zenpickd in FAULT: {st['fault']}")
@@ -393,8 +395,31 @@ class Holders:
         return t
 
 
+PIPE_PER_CLIENT = 2000
+
+
 def pipelined(path: str, n: int, give_up: float) -> Tally:
-    """``n`` status requests from a client that never reads; the daemon should close it."""
+    """``n`` status requests from clients that never read, at most ``PIPE_PER_CLIENT``
+    from each, all at once; the daemon should close every one of them."""
+    parts = [min(PIPE_PER_CLIENT, n - k) for k in range(0, n, PIPE_PER_CLIENT)]
+    results: list[Tally] = []
+    threads = [threading.Thread(target=lambda m=m: results.append(_pipelined(path, m, give_up)),
+                                daemon=True) for m in parts]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(give_up + 10)
+    t = Tally(note="; ".join(sorted({r.note for r in results if r.note})))
+    for r in results:
+        t.sent += r.sent
+        t.closed_by_daemon += r.closed_by_daemon
+    if len(parts) > 1:
+        t.note = f"{len(parts)} clients: " + t.note
+    return t
+
+
+def _pipelined(path: str, n: int, give_up: float) -> Tally:
+    """One client that never reads sends ``n`` status requests."""
     t = Tally()
     s = connect(path)
     if s is None:
@@ -425,7 +450,7 @@ def pipelined(path: str, n: int, give_up: float) -> Tally:
                 t.closed_by_daemon = 1
                 break
     if t.closed_by_daemon and blocked_at:
-        t.note = (f"closed {time.monotonic() - blocked_at:.1f} s after its buffers filled, "
+        t.note = (f"closed ~{time.monotonic() - blocked_at:.0f} s after its buffers filled, "
                   f"{t.sent} of {n} sent")
     elif t.closed_by_daemon:
         t.note = f"closed after all {n} were sent"
@@ -652,6 +677,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override for the daemon the probe starts")
     ap.add_argument("--keep", action="store_true", help="keep the started daemon's directory")
+    ap.add_argument("--warmup-picks", type=int, default=None, metavar="N",
+                    help="picks the started daemon makes before the probe (default 25, "
+                         "quick 1)")
     ap.add_argument("--settle", type=float, default=30.0,
                     help="seconds to wait for open files to return to the baseline")
     for k in FULL:
@@ -693,7 +721,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"probe: zenpickd pid {daemon.pid} in {work} (open files <= {args.nofile}); "
               "waiting for it to pick", file=sys.stderr)
         try:
-            daemon.wait_picking()
+            warm = args.warmup_picks if args.warmup_picks is not None \
+                else (1 if args.quick else 25)
+            daemon.wait_picking(picks=warm)
         except (RuntimeError, TimeoutError) as err:
             print(f"probe: {err}", file=sys.stderr)
             daemon.stop()

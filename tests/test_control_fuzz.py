@@ -157,7 +157,9 @@ def test_probe_quick_reports_its_figures(daemon):
     assert all(fig["held"].values()), fig["held"]
     for key in ("requests", "errors", "status", "fd", "rss_kb", "log_bytes", "picks"):
         assert key in fig, key
-    assert fig["requests"]["pipelined"] == probe.QUICK["pipelined"]
+    # the never-reading client is closed, whether or not it got all of its requests in
+    assert 0 < fig["requests"]["pipelined"] <= probe.QUICK["pipelined"]
+    assert fig["closed_by_daemon"]["pipelined"] == 1, fig["notes"]
     assert fig["status"]["max_latency_s"] is not None
     assert any(line.startswith("garbage") for line in table)
 

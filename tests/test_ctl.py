@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -251,3 +252,16 @@ def test_the_console_script_runs_without_a_traceback(tmp_path):
                        timeout=60, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert r.returncode == ctl.EXIT_NO_DAEMON
     assert json.loads(r.stdout)["error"]["exit"] == 3 and "Traceback" not in r.stderr
+
+
+def test_ctrl_c_while_waiting_is_130_without_a_traceback(fake):
+    d = fake(lambda conn, req: time.sleep(5))
+    p = subprocess.Popen([sys.executable, "-m", "zenpickd.ctl", "--json", "--timeout", "30",
+                          "--socket", str(d.path), "status"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    time.sleep(1.5)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == ctl.EXIT_INTERRUPTED, err
+    assert json.loads(out)["error"]["kind"] == "interrupted" and "Traceback" not in err

@@ -3,8 +3,8 @@
 Exit codes: 0 done, 1 the daemon refused (wrong state, busy, failed),
 2 usage (bad arguments, a socket path AF_UNIX cannot take, an unusable
 config), 3 no usable answer (no socket, connection refused, no permission,
-closed without a reply, a reply that is not JSON-RPC, no reply in time).
-With ``--json`` stdout gets exactly one JSON object: the result, or
+closed without a reply, a reply that is not JSON-RPC, no reply in time);
+130 interrupted (Ctrl-C). With ``--json`` stdout gets exactly one JSON object: the result, or
 ``{"error": {"kind", "message", "exit", ["code"]}}``.
 """
 
@@ -20,6 +20,7 @@ from pathlib import Path
 from zenpickd.control import BadReply, ControlClient, NoReply, RpcError, check_socket_path
 
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON = 0, 1, 2, 3
+EXIT_INTERRUPTED = 130                       # Ctrl-C while waiting (the shell's convention)
 
 COMMANDS = {
     "status": "state, mode, picks, success rates, model, trainer, drivers",
@@ -198,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
         return out.fail(EXIT_NO_DAEMON, "no_daemon", f"cannot reach zenpickd at {path}: {err}")
     except ValueError as err:
         return out.fail(EXIT_USAGE, "usage", str(err))
+    except KeyboardInterrupt:
+        return out.fail(EXIT_INTERRUPTED, "interrupted", "interrupted")
     except Exception as err:                 # nothing may end in a traceback
         return out.fail(EXIT_NO_DAEMON, "error", f"talking to zenpickd at {path}: "
                         f"{type(err).__name__}: {err}")

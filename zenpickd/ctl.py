@@ -4,8 +4,8 @@ Exit codes: 0 done, 1 the daemon refused (wrong state, busy, failed),
 2 usage (bad arguments, a socket path AF_UNIX cannot take, an unusable
 config), 3 no usable answer (no socket, connection refused, no permission,
 closed without a reply, a reply that is not JSON-RPC, no reply in time);
-130 interrupted (Ctrl-C). With ``--json`` stdout gets exactly one JSON object: the result, or
-``{"error": {"kind", "message", "exit", ["code"]}}``.
+130 interrupted (Ctrl-C). With ``--json`` stdout gets exactly one JSON
+object: the result, or ``{"error": {"kind", "message", "exit", ["code"]}}``.
 """
 
 from __future__ import annotations

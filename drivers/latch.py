@@ -69,11 +69,17 @@ class Latching(abc.ABC):
         compares it to end with an error."""
         return self._stop_count
 
+    def latch_now(self, reason: str) -> None:
+        """Latch at once, without waiting for anything: every later request is
+        refused, and every wait that began before ends (``stop_count``). The safe
+        stop latches every device this way before it halts any of them."""
+        self.latch.set(reason)
+        self._stop_count += 1
+
     async def stop(self, reason: str = "stop requested") -> None:
         """Latch, then halt now (idempotent, safe in any state). The latch is
         set even when halting fails; the halt's error propagates."""
-        self.latch.set(reason)
-        self._stop_count += 1
+        self.latch_now(reason)
         await self._halt()
 
     async def halt(self) -> None:

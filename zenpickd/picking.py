@@ -128,6 +128,24 @@ def _log_release_error(task: asyncio.Task) -> None:
         log.warning("release_failed", error=str(task.exception()))
 
 
+def _first_error(eg: BaseExceptionGroup) -> BaseException:
+    """The error a task group ended with (a device's error first): one cause, as a
+    single awaited call would raise it."""
+    from drivers.errors import DeviceError
+
+    flat: list[BaseException] = []
+
+    def walk(e: BaseException) -> None:
+        if isinstance(e, BaseExceptionGroup):
+            for x in e.exceptions:
+                walk(x)
+        else:
+            flat.append(e)
+
+    walk(eg)
+    return next((e for e in flat if isinstance(e, DeviceError)), flat[0])
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -270,8 +288,13 @@ class Picker:
             # the fingers open while the gantry travels at the safe height
             if here.z < s.safe_z - 1e-3:
                 await self._move(Pose(here.x, here.y, s.safe_z, here.yaw))
-            await asyncio.gather(self._track(h["x"], h["y"], s.safe_z, yaw, enc0),
-                                 self._open(open_w))
+            # a task group: if one fails the other is cancelled, none runs on unowned
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._track(h["x"], h["y"], s.safe_z, yaw, enc0))
+                    tg.create_task(self._open(open_w))
+            except ExceptionGroup as eg:
+                raise _first_error(eg) from None
             if s.approach_clearance > 0:
                 z_pre = max(z_grip, h["z"]) + s.approach_clearance
                 await self._track(h["x"], h["y"], min(z_pre, s.safe_z), yaw, enc0)

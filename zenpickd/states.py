@@ -67,6 +67,7 @@ TABLE: dict[tuple[Machine, Job, str], tuple[Machine, Job]] = {
     (M.READY, J.PAUSING, "start"): (M.READY, J.PICKING),
     (M.READY, J.PAUSED, "start"): (M.READY, J.PICKING),
     (M.READY, J.NONE, "stop"): (M.READY, J.NONE),
+    (M.STARTING, J.NONE, "stop"): (M.STARTING, J.NONE),   # no autostart then
     (M.READY, J.NONE, "home"): (M.READY, J.HOMING),
     (M.READY, J.NONE, "calibrate"): (M.READY, J.CALIBRATING),
     (M.READY, J.PICKING, "pause"): (M.READY, J.PAUSING),
@@ -85,7 +86,9 @@ for _j in (J.HOMING, J.CALIBRATING, *_PICK, J.ENDING):
     # the job is NONE only when its task has ended
     TABLE[(M.READY, _j, "stop")] = (M.READY, J.ENDING)
     TABLE[(M.READY, _j, "job_done")] = (M.READY, J.NONE)
-for _j in (J.HOMING, J.CALIBRATING):
+for _j in (J.HOMING, J.CALIBRATING, J.ENDING):
+    # bring-up's jobs stop as any (the rest of bring-up then starts no other job)
+    TABLE[(M.STARTING, _j, "stop")] = (M.STARTING, J.ENDING)
     TABLE[(M.STARTING, _j, "job_done")] = (M.STARTING, J.NONE)
 for _m in (M.STARTING, M.READY, M.FAULT):
     for _j in Job:
@@ -98,6 +101,7 @@ TABLE[(M.FAULT, J.NONE, "job_done")] = (M.FAULT, J.NONE)
 #: The states that can exist.
 STATES: tuple[tuple[Machine, Job], ...] = (
     (M.STARTING, J.NONE), (M.STARTING, J.HOMING), (M.STARTING, J.CALIBRATING),
+    (M.STARTING, J.ENDING),
     (M.READY, J.NONE), (M.READY, J.HOMING), (M.READY, J.CALIBRATING),
     (M.READY, J.PICKING), (M.READY, J.PAUSING), (M.READY, J.PAUSED), (M.READY, J.ENDING),
     (M.FAULT, J.NONE), (M.STOPPING, J.NONE),

@@ -90,7 +90,10 @@ class Supervisor:
                                              lag_fault=cfg.watchdog.lag_fault)
         self._stop = asyncio.Event()
         self._job_task: asyncio.Task | None = None
+        self._ending_job: asyncio.Task | None = None
         self._jobs_started = 0
+        self._faults = 0                  # safe stops so far (a reset re-checks it)
+        self._bring_up_stopped = False
         self._picking: jobs.PickingJob | None = None
         self._safe_stopping = False
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
@@ -130,6 +133,9 @@ class Supervisor:
             except Exception as err:
                 log.exception("bring_up_failed", error=str(err))
                 await self.safe_stop(f"bring-up failed: {err}")
+            # READY in every case but an unusable config: a cell in FAULT is up and
+            # waits for a person (systemd must not restart it into homing again)
+            self.notifier.ready(self._status_line())
         except StartupError as err:
             log.error("cannot_start", reason=str(err))
             print(f"zenpickd: cannot start: {err}", file=sys.stderr)
@@ -202,8 +208,11 @@ class Supervisor:
                                                                 *args)
 
     async def _bring_up(self) -> None:
-        """In order: heavy imports, devices, safety monitors, belt halted, learning,
-        calibration, homing (if configured), autocalibration, READY, autostart."""
+        """In order: heavy imports, devices built, learning, calibration and the
+        planner (warmed up before any driver runs), devices connected, safety
+        monitors, belt halted, homing (if configured), autocalibration, ready,
+        autostart. A fault on the way leaves the cell in FAULT; the caller sends
+        READY either way (the daemon serves; its state tells the rest)."""
         cfg = self.cfg
         # Import the heavy modules (sklearn, skops, numba kernels) before any
         # driver runs: an import holds the event loop for seconds, and a
@@ -211,6 +220,7 @@ class Supervisor:
         import zenpickd.calibrate
         import zenpickd.learning.model
         import zenpickd.perception.pipeline  # noqa: F401
+        from zenpickd.calibration import CalibrationError
         from zenpickd.perception.features import FeatureConfig, feature_length, schema_version
         from zenpickd.training import Training
 
@@ -221,46 +231,48 @@ class Supervisor:
             except ConfigError as err:
                 raise StartupError(str(err)) from None
         d = self.devices
-        for name, dev in d.items():
-            await self._connect_with_backoff(name, dev)
-        in_fault = lambda: self.state.machine is Machine.FAULT  # noqa: E731
-        self._spawn(safety.plc_heartbeat(d.plc, self.safe_stop, in_fault=in_fault),
-                    "plc_heartbeat")
-        self._spawn(safety.estop_monitor(d.plc, self.safe_stop, in_fault=in_fault), "estop")
-        dc = cfg.disk
-        self.disk = safety.DiskGuard(cfg.cell.state_dir, dc.warn_free, dc.pause_free, dc.period,
-                                     self._disk_low)
-        self.disk.check()
-        self._spawn(self.disk.run(), "disk")
-        await d.plc.belt_halt()
-        self.belt = Belt(d.plc, d.clock, cfg.picking.belt_speed, cfg.picking.clean_advance)
         fcfg = FeatureConfig(use_unknown=cfg.picking.use_unknown)
         self.feature_schema = schema_version(fcfg)
         self.training = Training(cfg, d.clock, self.feature_schema, feature_length(fcfg),
                                  stderr=self.trainer_stderr)
         await self.training.start(self.stats.total_attempts, self._spawn)
+        self.belt = Belt(d.plc, d.clock, cfg.picking.belt_speed, cfg.picking.clean_advance)
         await self._load_calibration()
-        starting = lambda: self.state.machine is Machine.STARTING  # noqa: E731
-        if cfg.gantry.home_on_start and not d.gantry.homed and starting():
+        try:
+            for name, dev in d.items():
+                await self._connect_with_backoff(name, dev)
+        finally:            # the monitors run even when a device did not connect
+            in_fault = lambda: self.state.machine is Machine.FAULT  # noqa: E731
+            self._spawn(safety.plc_heartbeat(d.plc, self.safe_stop, in_fault=in_fault),
+                        "plc_heartbeat")
+            self._spawn(safety.estop_monitor(d.plc, self.safe_stop, in_fault=in_fault),
+                        "estop")
+            dc = cfg.disk
+            self.disk = safety.DiskGuard(cfg.cell.state_dir, dc.warn_free, dc.pause_free,
+                                         dc.period, self._disk_low)
+            self.disk.check()
+            self._spawn(self.disk.run(), "disk")
+        await d.plc.belt_halt()
+        go_on = lambda: (self.state.machine is Machine.STARTING  # noqa: E731
+                         and not self._bring_up_stopped)
+        if cfg.gantry.home_on_start and not d.gantry.homed and go_on():
             await self._run_job("home", jobs.home_job(self))
         if not d.gantry.homed:
             log.warning("gantry_not_homed",
                         hint="run `zenpickctl home` (or `start`, which homes first)")
-        if self.calibration is None and cfg.cell.autostart and starting():
-            from zenpickd.calibration import CalibrationError
+        if self.calibration is None and cfg.cell.autostart and go_on():
             log.info("no_calibration_autocalibrating", path=str(cfg.calibration_path))
             try:
                 await self._run_job("calibrate",
                                     jobs.calibrate_job(self, cfg.calibration.points))
-            except CalibrationError as err:
+            except (CalibrationError, ValueError) as err:
                 log.error("autocalibration_failed", error=str(err))
-        if not starting():
+        if self.state.machine is not Machine.STARTING:
             return                                          # a fault during bring-up
         self.state.apply("ready")
-        self.notifier.ready(f"idle; {self.stats.total_attempts} attempts stored")
         log.info("ready", attempts=self.stats.total_attempts, homed=d.gantry.homed,
                  model=self.training.model_info().get("version"))
-        if cfg.cell.autostart:
+        if cfg.cell.autostart and not self._bring_up_stopped:
             await self.rpc_start()
 
     async def _connect_with_backoff(self, name: str, dev, tries: int = 5) -> None:
@@ -407,14 +419,16 @@ class Supervisor:
 
     # -- the safe stop -------------------------------------------------------------------
     async def _halt_all(self, why: str) -> None:
-        """Latch and halt every motion device, each in its own try (bounded)."""
-        for dev in self.motion_devices:
-            dev.latch.set(why)
-        for dev in self.motion_devices:
-            try:
-                await asyncio.wait_for(dev.stop(why), 3.0)
-            except Exception as err:
-                log.error("halt_failed", device=dev.name, why=why, error=repr(err))
+        """Latch every motion device at once, then halt them together (bounded; each
+        failure logged): the belt does not wait for the gantry's deceleration."""
+        devs = self.motion_devices
+        for dev in devs:
+            dev.latch_now(why)
+        results = await asyncio.gather(*(asyncio.wait_for(dev.stop(why), 3.0) for dev in devs),
+                                       return_exceptions=True)
+        for dev, r in zip(devs, results, strict=True):
+            if isinstance(r, BaseException):
+                log.error("halt_failed", device=dev.name, why=why, error=repr(r))
 
     async def safe_stop(self, reason: str) -> None:
         """The one safe stop every fault fans into (idempotent)."""
@@ -422,8 +436,9 @@ class Supervisor:
             return
         self._safe_stopping = True
         try:
+            self._faults += 1
             for dev in self.motion_devices:        # refuse motion before anything else runs
-                dev.latch.set(reason)
+                dev.latch_now(reason)
             if self.state.machine is not Machine.STOPPING:
                 self.fault = reason
                 self.state.apply("fault", reason)
@@ -463,9 +478,11 @@ class Supervisor:
         except Refused as err:
             raise RpcError(REFUSED, str(err)) from None
 
-    def _start_job(self, request: str, coro) -> asyncio.Task:
+    def _start_job(self, request: str, coro, benign: tuple = ()) -> asyncio.Task:
         """Enter the job ``request`` starts (the table refuses otherwise) and run
-        ``coro`` as the one task that owns motion."""
+        ``coro`` as the one task that owns motion. An exception of a ``benign``
+        type ends the job without a fault (a calibration that found too few
+        points); every other error is a safe stop."""
         try:
             self._request(request)
         except BaseException:
@@ -473,31 +490,35 @@ class Supervisor:
             raise
         self._jobs_started += 1
         name = f"job-{request}-{self._jobs_started}"
-        task = asyncio.create_task(self._job_body(name, coro), name=name)
+        task = asyncio.create_task(self._job_body(name, coro, benign), name=name)
         task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved
         task.add_done_callback(lambda t: coro.close())  # cancelled before it ran
         task.add_done_callback(self._job_finished)      # ... its finally never ran
         self._job_task = task
         return task
 
-    async def _job_body(self, name: str, coro):
+    async def _job_body(self, name: str, coro, benign: tuple):
         jobs.MOTION_OWNER.set(name)
+        me = asyncio.current_task()
         try:
             return await coro
         except asyncio.CancelledError:
             raise
-        except (DeviceError, PhaseTimeout) as err:
-            await self.safe_stop(str(err))
-            raise
         except Exception as err:
-            from zenpickd.calibration import CalibrationError
-            if isinstance(err, CalibrationError | ValueError):
+            if self._ending_job is me and isinstance(err, DeviceError):
+                log.info("job_ended_by_stop", job=name, error=str(err))
+                raise                               # the operator's stop halted it
+            if benign and isinstance(err, benign):
+                log.warning("job_failed", job=name, error=str(err))
                 raise                               # the job failed; the cell is fine
-            log.exception("job_crashed")
-            await self.safe_stop(f"job crashed: {err!r}")
+            if isinstance(err, DeviceError | PhaseTimeout):
+                await self.safe_stop(str(err))
+            else:
+                log.exception("job_crashed", job=name)
+                await self.safe_stop(f"job {name} crashed: {err!r}")
             raise
         finally:
-            self._job_finished(asyncio.current_task())
+            self._job_finished(me)
 
     def _job_finished(self, task) -> None:
         """The job ``task`` has ended (idempotent): no job owns motion now."""
@@ -507,22 +528,43 @@ class Supervisor:
             if self.state.allowed("job_done"):
                 self.state.apply("job_done")
 
-    async def _run_job(self, request: str, coro):
-        """Start a job and wait for it; its errors reach the caller."""
-        return await self._start_job(request, coro)
+    async def _run_job(self, request: str, coro, benign: tuple = ()):
+        """Start a job and wait for it (bring-up). A job ended by a fault or a stop
+        returns None; a benign failure raises to the caller."""
+        from zenpickd.calibration import CalibrationError
+
+        task = self._start_job(request, coro, benign or (CalibrationError, ValueError))
+        await asyncio.wait({task})
+        if task.cancelled():
+            return None
+        err = task.exception()
+        if err is None:
+            return task.result()
+        if isinstance(err, CalibrationError | ValueError):
+            raise err
+        return None                              # a fault: the safe stop has run
 
     async def _cancel_job(self) -> None:
+        """End the job now: halt the devices first (unlatched; a move or homing in
+        progress ends with a DeviceError, taken as this stop, not a fault), then
+        cancel the task and wait for it."""
         task = self._job_task
         if task is None or task.done():
             return
-        task.cancel()
-        if self.picker is not None:
-            self.picker.abort()
-        await asyncio.wait({task}, timeout=5.0)
-        if self.devices is not None:
-            for dev in self.motion_devices:    # a cancelled move may still be running
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(dev.halt(), 3.0)
+        self._ending_job = task
+        try:
+            if self.picker is not None:
+                self.picker.abort()
+            results = await asyncio.gather(
+                *(asyncio.wait_for(dev.halt(), 3.0) for dev in self.motion_devices),
+                return_exceptions=True)
+            for dev, r in zip(self.motion_devices, results, strict=True):
+                if isinstance(r, BaseException):
+                    log.error("halt_failed", device=dev.name, why="stop", error=repr(r))
+            task.cancel()
+            await asyncio.wait({task}, timeout=5.0)
+        finally:
+            self._ending_job = None
 
     async def _disk_low(self, why: str) -> None:
         """Free space ran low: pause picking at its next safe point (cleanly, before
@@ -611,6 +653,8 @@ class Supervisor:
         """End the job: picking after its pick in flight (then the gantry parks),
         homing and calibration at once. Returns when the job has ended."""
         st = self.state
+        if st.machine is Machine.STARTING:
+            self._bring_up_stopped = True          # no autocalibration, no autostart
         if st.job is Job.NONE:
             self._request("stop")
             return {"state": st.label}
@@ -666,11 +710,8 @@ class Supervisor:
             raise RpcError(REFUSED, f"devices not up: {self.fault}")
         if self._job_task is not None and not self._job_task.done():
             raise RpcError(REFUSED, "the stopped job is still ending; try again")
-        try:
-            if await self.devices.plc.estop():
-                raise RpcError(REFUSED, "e-stop still active: release it first")
-        except DeviceError as err:
-            raise RpcError(REFUSED, f"cannot read the e-stop: {err}") from None
+        faults = self._faults
+        await self._estop_released()
         for name, dev in self.devices.items():
             if dev.health().state is HealthState.FAULT:
                 reset = getattr(dev, "reset", None)
@@ -681,14 +722,25 @@ class Supervisor:
                         await self._connect_with_backoff(name, dev, tries=2)
                 except DeviceError as err:
                     raise RpcError(REFUSED, f"{name} still faulted: {err}") from None
+        # the resets took time: check again, just before anything is released
+        await self._estop_released()
+        if self._faults != faults or self.state.machine is not Machine.FAULT:
+            raise RpcError(REFUSED, f"a new fault during the reset: {self.fault}")
+        self._request("estop_reset")              # first out of FAULT, then release
+        self.fault = None
         for dev in self.motion_devices:
             dev.release()
-        self.fault = None
-        self._request("estop_reset")
         if not self.devices.gantry.homed:
             log.warning("gantry_not_homed",
                         hint="run `zenpickctl home` (or `start`, which homes first)")
         return {"state": self.state.label, "homed": self.devices.gantry.homed}
+
+    async def _estop_released(self) -> None:
+        try:
+            if await self.devices.plc.estop():
+                raise RpcError(REFUSED, "e-stop still active: release it first")
+        except DeviceError as err:
+            raise RpcError(REFUSED, f"cannot read the e-stop: {err}") from None
 
     async def rpc_calibrate(self, points: int | None = None) -> dict:
         pts = self.cfg.calibration.points if points is None else points
@@ -703,12 +755,14 @@ class Supervisor:
             raise RpcError(INVALID_PARAMS, f"points={pts}: {err}") from None
         if self.devices is None:
             raise RpcError(REFUSED, "devices not up")
-        cal = await self._run_job_rpc("calibrate", jobs.calibrate_job(self, pts))
+        from zenpickd.calibration import CalibrationError
+        cal = await self._run_job_rpc("calibrate", jobs.calibrate_job(self, pts),
+                                      benign=(CalibrationError, ValueError))
         return {"rms_m": cal.rms, "max_residual_m": cal.max_residual, "points": pts,
                 "path": str(self.cfg.calibration_path)}
 
-    async def _run_job_rpc(self, request: str, coro):
-        task = self._start_job(request, coro)
+    async def _run_job_rpc(self, request: str, coro, benign: tuple = ()):
+        task = self._start_job(request, coro, benign)
         try:
             return await asyncio.shield(task)
         except asyncio.CancelledError:

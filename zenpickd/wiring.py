@@ -198,6 +198,11 @@ def start_emulators(cfg: Config, world, options: dict[str, dict]) -> list:
 
 
 def build_devices(cfg: Config) -> Devices:
+    if cfg.gantry.backend == "serial" and cfg.gantry.options.get("axes", "xyza") != "xyza":
+        raise ConfigError(
+            f"gantry.options.axes = {cfg.gantry.options.get('axes')!r}: the daemon picks at "
+            "every angle and needs the yaw axis; use a 4-axis (grblHAL-class) controller "
+            "with axes = 'xyza'")
     kinds = {"camera": cfg.camera, "gantry": cfg.gantry, "gripper": cfg.gripper, "plc": cfg.plc}
     needs_world = any(d.backend == "sim" or d.options.get("emulate") for d in kinds.values())
     world = make_world(cfg) if needs_world else None

@@ -617,7 +617,7 @@ class Canopen402Gantry(Gantry):
             finally:
                 for a in axes:
                     with contextlib.suppress(DeviceError):
-                        if self.stop_count == stops:
+                        if self.stop_count == stops and not self.latch.latched:
                             self._send(a, cia402.ENABLE_OPERATION, stale=False)
                         await self._write(a, 0x6060, cia402.MODE_PROFILE_POSITION)
             for a in axes:
@@ -658,8 +658,13 @@ class Canopen402Gantry(Gantry):
         return self._pose()
 
     async def _halt(self) -> None:
+        """Halt (controlword bit 8) every axis in operation; an axis not enabled is
+        left alone: a halt word with the low bits clear would be "disable voltage",
+        and a z axis without a brake would drop."""
         if self.network is not None:
             for a in self.axes.values():
+                if a.cw & cia402.ENABLE_OPERATION != cia402.ENABLE_OPERATION:
+                    continue
                 with contextlib.suppress(DeviceError):
                     self._send(a, (a.cw & ~cia402.CW_NEW_SET_POINT) | cia402.CW_HALT,
                                stale=False)

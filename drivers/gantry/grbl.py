@@ -581,8 +581,13 @@ class GrblGantry(Gantry):
         self._reached = None
         try:
             await self._command("$H", timeout=timeout, stops=stops)
-        except DeviceTimeout:
-            await self._halt()
+        except BaseException:
+            # whatever ends the wait while homing (a timeout, a stop, a cancelled
+            # task): GRBL ignores a feed hold during the cycle; only a soft reset
+            # ends it (ALARM:6, the homing is lost)
+            if self._homing:
+                with contextlib.suppress(DeviceError):
+                    self._soft_reset()
             raise
         finally:
             self._homing = False
@@ -597,12 +602,20 @@ class GrblGantry(Gantry):
         if self._state not in (HealthState.OK, HealthState.DEGRADED):
             raise DeviceLost(self.name, f"not connected ({self._detail})")
 
-    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
-        self._ready()
+    def check_target(self, pose: Pose) -> None:
+        """The base checks, then this controller's own: a 3-axis gantry's fixed yaw
+        and the machine space read at connect (so ``reachable`` knows them too and a
+        target the controller would refuse is never sent)."""
+        super().check_target(pose)
         if "yaw" not in self.axes and abs(pose.yaw - self.fixed_yaw) > self.yaw_tolerance:
             raise DeviceRefused(f"{self.name}.yaw", f"target yaw={pose.yaw:.4g} rad: this "
                                                     f"3-axis gantry's yaw is fixed at "
                                                     f"{self.fixed_yaw:.4g} rad")
+        if self.machine_space:
+            self._machine_of(pose)
+
+    async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
+        self._ready()
         target = self._machine_of(pose)
         stops = self.stop_count
         feed = self._feed(target, speed)

@@ -44,6 +44,16 @@ class PlcGripper(Gripper):
         except DeviceError as e:
             raise type(e)(self.name, f"via {e.device}: {e.message}") from e
 
+    def latch_now(self, reason: str) -> None:
+        """Latch this gripper and the PLC link its commands go through."""
+        super().latch_now(reason)
+        self.plc.latch.set(reason)
+
+    def release(self) -> None:
+        super().release()
+        if self._own:
+            self.plc.release()
+
     async def _set_opening(self, opening: float, timeout: float) -> float:
         loop = asyncio.get_running_loop()
         await self._guard(self.plc.set_gripper(opening))

@@ -253,7 +253,7 @@ class ModbusPlc(Plc):
 
     def _unless_stopped(self, stops: int, what: str) -> Callable[[], None]:
         def guard() -> None:
-            if self.stop_count != stops:
+            if self.stop_count != stops or self.latch.latched:
                 raise DeviceError(self.name, f"{what} ended by a stop "
                                              f"({self.latch.reason or 'stop'})")
         return guard
@@ -315,7 +315,9 @@ class ModbusPlc(Plc):
 
     # -- gripper on PLC outputs ---------------------------------------------
     async def set_gripper(self, opening: float) -> None:
-        """Write the gripper opening command (m) for a gripper on PLC outputs."""
+        """Write the gripper opening command (m) for a gripper on PLC outputs
+        (refused while this PLC link's stop is latched, as every motion request)."""
+        self.latch.check(f"gripper command {opening} m")
         counts = round(opening / R.GRIPPER_CMD.scale)
         if not 0 <= counts <= 0xFFFF:
             raise ValueError(f"gripper opening {opening} m outside the register's 0..0.655 m")

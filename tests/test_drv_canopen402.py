@@ -548,3 +548,21 @@ def test_cia402_eds_has_identity_mapping_flags_and_every_object_used():
     assert [od[0x6099][k].name for k in (1, 2)] == ["Speed during search for switch",
                                                     "Speed during search for zero"]
     assert od[0x6098].default == 35 and od[0x6502].default == 0x21
+
+
+@aio
+async def test_a_halt_never_disables_a_drive_that_is_not_in_operation(drives, cell, channel,
+                                                                      tpdo):
+    """A halt is controlword bit 8 on top of "enable operation"; sent to a drive
+    that is not enabled (after a latched reset, which enables none) a halt word
+    with the low bits clear would mean "disable voltage": a z axis without a
+    brake would drop. The driver sends nothing to such a drive."""
+    g = driver(channel, **tpdo[1])
+    g.latch_now("latched before connect")    # e.g. a daemon that starts in FAULT
+    await g.connect()                        # latched: configured, enables none
+    t0 = time.monotonic()
+    await g.stop("a stop")
+    await g.close()
+    for ax in AXES:
+        cws = [r.value for r in drives.motion_commands(ax) if r.t >= t0 and r.index == 0x6040]
+        assert all(v & 0x0F == cia402.ENABLE_OPERATION for v in cws), (ax, [hex(v) for v in cws])

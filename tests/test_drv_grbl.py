@@ -397,6 +397,36 @@ async def test_homing_timeout_resets_the_cycle(cell):
     emu.stop()
 
 
+@pytest.mark.parametrize("how", ["cancel", "halt"])
+@aio
+async def test_homing_ended_by_the_host_stops_the_controller(cell, how):
+    """A cancelled homing task (an operator's stop, a shutdown) or a halt during
+    homing ends the cycle at the controller: GRBL ignores a feed hold while
+    homing, so the driver resets (ALARM:6, homing lost), and nothing moves on."""
+    emu, g = start(cell, "grbl-mpos", emu={"settings": {**FAST, 25: 3000.0}})
+    await g.connect()
+    homing = asyncio.create_task(g.home(timeout=30))
+    await asyncio.sleep(0.4)
+    with cell.lock:
+        assert cell.gantry.moving                       # the cycle runs
+    if how == "cancel":
+        homing.cancel()
+    else:
+        await g.halt()
+    with pytest.raises((asyncio.CancelledError, DeviceError)):
+        await homing
+    await asyncio.sleep(0.3)
+    with cell.lock:
+        assert not cell.gantry.moving
+        p0 = dict(cell.gantry.position)
+    await asyncio.sleep(0.5)
+    with cell.lock:
+        assert cell.gantry.position == p0               # it stays where it stopped
+    assert not g.homed and emu.state == "Alarm"
+    await g.close()
+    emu.stop()
+
+
 @aio
 async def test_an_unasked_hold_is_a_fault(cell):
     emu, g = start(cell, "grbl-mpos", emu={"watchdog": 0.6})

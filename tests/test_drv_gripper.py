@@ -179,6 +179,9 @@ async def test_plc_gripper_stop_latches_no_command_reaches_the_plc(cell):
         await g.stop("e-stop")
         with pytest.raises(DeviceLatched, match=r"^gripper: opening 0.2 m refused: stop latched"):
             await g.set_opening(0.2)
+        # the PLC link under it is latched too: its command path refuses as well
+        with pytest.raises(DeviceLatched, match=r"^gripper\.plc: gripper command 0.2 m refused"):
+            await g.plc.set_gripper(0.2)
         await asyncio.sleep(0.1)
         assert [w.value for w in emu.gripper_commands] == [10000]   # a stop opens nothing
         assert await g.opening() == pytest.approx(0.1, abs=1e-3)

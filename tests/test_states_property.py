@@ -112,6 +112,19 @@ class Cell(RuleBasedStateMachine):
         self.world.fail_next_move = True
 
     @rule()
+    def planner_error_on_next_decision(self) -> None:
+        planner = self.sup.planner
+        if planner is None or getattr(planner, "_armed", False):
+            return
+        real = planner.plan
+
+        def once(*a, **k):
+            planner.plan, planner._armed = real, False
+            raise ValueError("injected: Input X contains NaN")
+
+        planner.plan, planner._armed = once, True
+
+    @rule()
     def monitor_fault(self) -> None:
         self.calls.append(self.loop.create_task(self.sup.safe_stop("injected fault")))
 

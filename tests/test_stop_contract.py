@@ -279,3 +279,204 @@ def test_low_disk_pauses_picking_cleanly_and_refuses_to_resume(tmp_path):
         await run
 
     asyncio.run(main())
+
+
+class _Datagrams:
+    """A NOTIFY_SOCKET: what the daemon tells systemd."""
+
+    def __init__(self, tmp_path):
+        import socket
+
+        self.path = tmp_path / "notify.sock"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.path))
+        self.sock.setblocking(False)
+
+    def read(self) -> list[str]:
+        out = []
+        while True:
+            try:
+                out.append(self.sock.recv(4096).decode())
+            except BlockingIOError:
+                return out
+
+
+@pytest.mark.parametrize("job", ["homing", "calibrating"])
+def test_a_fault_in_a_bring_up_job_waits_in_fault_and_still_reports_ready(tmp_path, job):
+    from zenpickd.notify import Notifier
+
+    async def main():
+        sock = _Datagrams(tmp_path)
+        sections = {"cell": {"autostart": job == "calibrating"}}
+        sup, world = kinematic_supervisor(tmp_path, **sections)
+        sup.notifier = Notifier(str(sock.path))
+        if job == "calibrating":
+            sup._make_planner_fn = None          # no calibration file: autocalibration runs
+        seen = []
+        sup.state.listeners.append(lambda t: seen.append(t.new[1].value))
+        run = asyncio.create_task(sup.run())
+        await _until(lambda: job in seen, f"bring-up {job}")
+        world.estop = True
+        await _until(lambda: sup.state.label == "fault", "fault")
+        await _until(lambda: any(d.startswith("READY=1") for d in sock.read()) or
+                     run.done(), "READY=1")
+        assert not run.done(), "run() ended (raised?) after a fault in bring-up"
+        n = len(world.commands)
+        await sup.devices.clock.sleep(1.0)
+        assert world.commands[n:] == []
+        world.estop = False
+        await sup.rpc_estop_reset()
+        assert sup.state.label == "idle"
+        sup.request_stop()
+        assert await run == 0
+
+    asyncio.run(main())
+
+
+def test_an_unexpected_error_in_the_picking_job_is_a_safe_stop(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path)
+        run = await _up(sup)
+        await sup.rpc_start()
+        await _until(lambda: sup.stats.picks >= 1, "picking")
+
+        def broken(depth, model, rng):
+            raise ValueError("Input X contains NaN")
+
+        sup.planner.plan = broken
+        await _until(lambda: sup.state.label == "fault", "fault")
+        assert "ValueError('Input X contains NaN')" in sup.fault
+        assert world.belt_speed == 0.0
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_a_stop_during_bring_up_homing_ends_it_and_nothing_starts(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, cell={"autostart": True})
+        world.tagger = MOTION_OWNER.get
+        world.gantry.position.update({"x": 0.0, "y": 0.0, "z": 0.0})   # far from home
+        run = asyncio.create_task(sup.run())
+        await _until(lambda: sup.state.label == "homing", "bring-up homing")
+        await sup.devices.clock.sleep(0.1)
+        await sup.rpc_stop()
+        await _until(lambda: sup.state.label in ("idle", "fault"), "bring-up done")
+        assert sup.state.label == "idle" and not sup.devices.gantry.homed
+        n = len(world.commands)
+        await sup.devices.clock.sleep(1.0)
+        assert world.commands[n:] == [] and not world.gantry.moving   # no autostart
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_a_fault_during_the_reset_keeps_the_cell_in_fault(tmp_path):
+    async def main():
+        sup, _ = kinematic_supervisor(tmp_path)
+        run = await _up(sup)
+        await sup.safe_stop("first")
+        real = sup.devices.plc.estop
+        calls = []
+
+        async def estop():                       # a second fault while the reset checks
+            calls.append(1)
+            if len(calls) == 1:
+                sup._faults += 1                 # as a monitor's safe stop would count it
+                sup.fault = "second"
+            return await real()
+
+        sup.devices.plc.estop = estop
+        from zenpickd.control import RpcError
+        with pytest.raises(RpcError, match="a new fault during the reset: second"):
+            await sup.rpc_estop_reset()
+        assert sup.state.label == "fault"
+        assert sup.devices.gantry.latch.latched
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_a_handle_out_of_reach_is_skipped_and_nothing_moves(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, gantry={"travel": {"x": [0.0, 1.0]},
+                                                            "chute": [0.75, 1.3, 0.45],
+                                                            "park": [0.75, 1.3, 0.6]},
+                                          grid={"nx": 200})
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        from zenpickd.perception.policy import Choice
+
+        plan = sup.planner.plan
+
+        def far(depth, model, rng):              # the handle lies beyond x travel
+            p = plan(depth, model, rng)
+            p.chosen = dict(p.chosen, x=1.2)
+            p.choice = Choice(index=0, score=None, reason="test")
+            return p
+
+        sup.planner.plan = far
+        n = len(world.commands)
+        results = []
+        sup.observers.append(lambda s, r: results.append(r))
+        await sup.rpc_start()
+        await _until(lambda: len(results) >= 2, "two decisions")
+        await sup.rpc_stop()
+        assert all(r.verdict == "nothing" and r.reason == "out_of_reach" for r in results)
+        moves = [c for c in world.commands[n:] if c.kind == "gantry"]
+        assert all(c.value["x"] <= 1.0 for c in moves)           # only the park
+        assert sup.stats.total_attempts == 0
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_calibration_moves_in_the_configured_volume_after_a_background_at_park(tmp_path):
+    async def main():
+        sup, world = kinematic_supervisor(
+            tmp_path, gantry={"park": [0.75, 1.3, 0.6]},
+            calibration={"points": 27, "z_range": [0.1, 0.3]}, grid={"x0": 0.1, "nx": 200})
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        vol = sup.cfg.calibration_volume()
+        assert vol["x_range"] == pytest.approx((0.2, 1.0))       # the grid, 10 % inside
+        assert vol["y_range"] == pytest.approx((0.1, 0.9))
+        from zenpickd.control import RpcError
+        with pytest.raises(RpcError, match="sphere found at only 0 of 27"):
+            await sup.rpc_calibrate()                            # a flat world: no sphere
+        moves = [c.value for c in world.commands
+                 if c.kind == "gantry" and c.task.startswith("job-calibrate")]
+        assert moves[0] == pytest.approx({"x": 0.75, "y": 1.3, "z": 0.6, "yaw": 0.0})
+        grid = moves[1:-1]
+        assert len(grid) == 27 and moves[-1] == moves[0]        # back to park at the end
+        offset = 0.025 + 0.005                                   # sphere centre below the tips
+        for m in grid:
+            assert 0.2 - 1e-9 <= m["x"] <= 1.0 + 1e-9 and 0.1 - 1e-9 <= m["y"] <= 0.9 + 1e-9
+            assert 0.1 - 1e-9 <= m["z"] - offset <= 0.3 + 1e-9
+        assert sup.state.label == "idle"                         # a failed calibration is no fault
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_every_numba_kernel_releases_the_gil():
+    import importlib
+    import pkgutil
+
+    import numba.core.registry
+
+    import zenpickd.perception as perception
+
+    kernels = []
+    for m in pkgutil.iter_modules(perception.__path__):
+        mod = importlib.import_module(f"zenpickd.perception.{m.name}")
+        for name, obj in vars(mod).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                kernels.append((m.name, name, obj.targetoptions.get("nogil", False)))
+    assert len(kernels) >= 10
+    assert [k for k in kernels if not k[2]] == []

@@ -26,9 +26,9 @@ pytestmark = pytest.mark.timeout(600)
 def motion_since(devices, t0: float) -> list:
     """Every motion command the emulators received after ``t0`` (monotonic s),
     the stop's own halt excepted: GRBL motion lines; CiA 402 RPDOs and SDO writes
-    of 0x6040/0x607A whose controlword is not a halt; PLC belt-run requests,
+    of 0x6040/0x607A but a halt word (and the target in its RPDO); PLC belt-run requests,
     command writes with the run bit and gripper commands."""
-    from drivers.canopen.cia402 import CW_HALT
+    from drivers.canopen.cia402 import CW_HALT, CW_NEW_SET_POINT
     from drivers.emulators.grbl import GrblEmulator
     from drivers.emulators.modbus_plc import ModbusPlcEmulator
 
@@ -46,12 +46,18 @@ def motion_since(devices, t0: float) -> list:
         elif hasattr(emu, "motion_commands"):
             seen += 1
             for ax in ("x", "y", "z", "yaw"):
-                halt = False
+                # only a halt word may pass, with the target that rides in its RPDO
+                # (a target takes effect only with a new-set-point word, never a halt)
+                prev = None
                 for r in emu.motion_commands(ax):
-                    if r.index == 0x6040:
-                        halt = bool(r.value & CW_HALT)
-                    if r.t > t0 and not halt:
-                        out.append((ax, r))
+                    if r.t > t0:
+                        halt_word = (r.index == 0x6040 and r.value & CW_HALT
+                                     and not r.value & CW_NEW_SET_POINT)
+                        its_target = (r.index == 0x607A and r.via == "rpdo" and prev is not None
+                                      and prev.index == 0x6040 and prev.value & CW_HALT)
+                        if not (halt_word or its_target):
+                            out.append((ax, r))
+                    prev = r
     assert seen >= 2, f"no emulator records motion: {devices.emulators}"
     return out
 

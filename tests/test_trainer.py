@@ -313,3 +313,55 @@ def test_switching_the_feature_schema_refeaturises_old_attempts(tmp_path, with_f
     s.close()
     s2.close()
     t.close()
+
+
+def _gone_trainer(tmp_path: Path, schedule: list[str], poll: str) -> subprocess.Popen:
+    """A trainer whose first stdout line (``started``) has been read."""
+    cmd = [sys.executable, "-m", "zenpickd.learning.trainer", "--db", str(tmp_path / "a.db"),
+           "--models", str(tmp_path / "models"), "--schema-version", str(SCHEMA),
+           "--min-samples", "20", "--min-per-class", "3", "--poll", poll, "--nice", "0",
+           *schedule]
+    p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO)},
+                         cwd=REPO)
+    assert json.loads(p.stdout.readline())["event"] == "started"
+    return p
+
+
+@pytest.mark.parametrize("how", ["write", "idle", "eof", "every-n", "interval"])
+def test_trainer_exits_quietly_when_the_daemon_it_served_is_gone(tmp_path, how):
+    """Its stdout closed (the daemon gone): one JSON log line, exit 0, no traceback.
+
+    ``write``: a round's reply hits the closed pipe (BrokenPipeError);
+    ``idle``: no round pending, the closed pipe is noticed between polls;
+    ``eof``: stdin and stdout both closed, as when the daemon dies;
+    ``every-n`` / ``interval``: the other schedules notice it between rounds."""
+    s = AttemptStore(tmp_path / "a.db")
+    add(s, 40, seed=1)
+    schedule = {"write": ["--schedule", "stdin"], "idle": ["--schedule", "stdin"],
+                "eof": ["--schedule", "stdin"], "every-n": ["--schedule", "every-n", "--n", "500"],
+                "interval": ["--schedule", "interval", "--interval", "3600"]}[how]
+    # a long poll in "write" so that the write, not the idle check, meets the closed pipe
+    p = _gone_trainer(tmp_path, schedule, poll="30" if how == "write" else "0.05")
+    try:
+        p.stdout.close()
+        if how == "write":
+            p.stdin.write(b"train\n")
+            p.stdin.flush()
+        elif how == "eof":
+            p.stdin.close()
+        rc = p.wait(60)
+        err = p.stderr.read().decode()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        s.close()
+    assert rc == 0, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception" not in err
+    lines = [json.loads(x) for x in err.splitlines()]          # every line is JSON
+    stopping = [e for e in lines if e["event"] == "trainer_stopping"]
+    assert len(stopping) == 1 and stopping[0]["reason"] == "daemon gone: stdout closed", lines
+    if how == "write":        # the round ran (and published) before its reply met the pipe
+        assert any(e["event"] == "model_published" for e in lines)
+        assert pub.read_manifest(tmp_path / "models")["model_version"] == 1

@@ -26,6 +26,7 @@ ROUND_EVENTS = {"model_published", "round_skipped", "round_failed", "waiting_for
 class TrainerLink:
     def __init__(self, *, db: Path, models: Path, schema_version: int | None = None,
                  min_samples: int = 20, min_per_class: int = 3, keep: int = 5,
+                 max_model_bytes: int | None = None,
                  on_published: Callable[[dict], Awaitable[None]] | None = None,
                  python: str = sys.executable, stderr=None) -> None:
         self.argv = [python, "-m", "zenpickd.learning.trainer", "--db", str(db),
@@ -34,6 +35,8 @@ class TrainerLink:
                      "--keep", str(keep)]
         if schema_version is not None:
             self.argv += ["--schema-version", str(int(schema_version))]
+        if max_model_bytes is not None:  # the daemon's ModelLimits.max_bytes: publish no larger
+            self.argv += ["--max-model-bytes", str(int(max_model_bytes))]
         self.on_published = on_published
         self.stderr = stderr  # where the trainer's logs go (None: ours)
         self.state = "starting"

@@ -2,7 +2,8 @@
 
     python -m zenpickd.learning.trainer --db STATE/attempts.db --models STATE/models \\
         [--schedule interval|every-n|stdin] [--interval 10] [--n 100] [--keep 5] \\
-        [--min-samples 20] [--min-per-class 3] [--seed 0] [--schema-version V] [--nice 10]
+        [--min-samples 20] [--min-per-class 3] [--seed 0] [--schema-version V] [--nice 10] \\
+        [--max-model-bytes B]
 
 Schedules: ``interval`` a round every ``--interval`` seconds (the paper's
 fast mode); ``every-n`` a round each time ``--n`` new attempts have been
@@ -24,6 +25,9 @@ then one per round: ``model_published`` (``version``, ``path``,
 (``reason``); ``stopping`` at the end. Logs (structlog JSON) go to stderr.
 It exits 0 on SIGTERM, SIGINT, a ``quit`` line or stdin EOF (stdin mode);
 a round in progress is finished first, and its model is not published.
+When the daemon it serves is gone (its stdout closed: a write fails with
+BrokenPipeError, or the pipe reports its reader gone between rounds) it
+logs one ``trainer_stopping`` line and exits 0, with no traceback.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import argparse
 import json
 import os
 import queue
+import select
 import signal
 import sys
 import threading
@@ -44,7 +49,13 @@ from typing import Any
 import numpy as np
 
 from zenpickd.learning.forest import forest_settings, make_forest, oob_roc_auc
-from zenpickd.learning.publish import ManifestError, clean_temporaries, publish, read_manifest
+from zenpickd.learning.publish import (
+    MAX_MODEL_BYTES,
+    ManifestError,
+    clean_temporaries,
+    publish,
+    read_manifest,
+)
 from zenpickd.learning.store import AttemptStore, StoreError
 from zenpickd.logs import configure, get_logger
 
@@ -60,6 +71,7 @@ class TrainerConfig:
     min_per_class: int = 3
     keep: int = 5
     seed: int = 0
+    max_model_bytes: int = MAX_MODEL_BYTES
 
 
 class Trainer:
@@ -162,7 +174,8 @@ class Trainer:
             "forest": settings,
         }
         t2 = time.perf_counter()
-        manifest, path = publish(cfg.models, forest, fields, keep=cfg.keep)
+        manifest, path = publish(cfg.models, forest, fields, keep=cfg.keep,
+                                 max_bytes=cfg.max_model_bytes)
         log.info("model_published", version=manifest["model_version"], samples=n,
                  positives=pos, oob_roc_auc=oob, fit_s=round(fit_s, 3),
                  publish_s=round(time.perf_counter() - t2, 3), bytes=manifest["file_bytes"])
@@ -217,11 +230,46 @@ class Trainer:
 _out_lock = threading.Lock()
 
 
+class DaemonGone(Exception):
+    """The reader of our stdout is gone: nobody is left to serve."""
+
+
+def _silence(stream, fd: int) -> None:
+    """Point ``fd`` at /dev/null so that the interpreter's last flush of
+    ``stream`` at exit cannot raise (and print) BrokenPipeError again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
 def emit(event: dict[str, Any]) -> None:
-    """One JSON line on stdout (the protocol channel)."""
+    """One JSON line on stdout (the protocol channel); DaemonGone if its reader is gone."""
     with _out_lock:
-        sys.stdout.write(json.dumps(event) + "\n")
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(json.dumps(event) + "\n")
+            sys.stdout.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            _silence(sys.stdout, sys.stdout.fileno())
+            raise DaemonGone("stdout closed") from None
+
+
+def stdout_gone() -> bool:
+    """True when stdout is a pipe or socket whose reader has closed it (checked
+    without writing; a file or terminal is never gone)."""
+    try:
+        p = select.poll()
+        p.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in p.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
+def _check_stdout() -> None:
+    if stdout_gone():
+        raise DaemonGone("stdout closed")
 
 
 def _stdin_lines(q: queue.Queue) -> None:
@@ -240,6 +288,7 @@ def run(trainer: Trainer, schedule: str, interval: float, n: int, poll: float) -
             try:
                 cmd = q.get(timeout=poll)
             except queue.Empty:
+                _check_stdout()
                 continue
             if cmd is None:
                 return "stdin closed"
@@ -251,8 +300,12 @@ def run(trainer: Trainer, schedule: str, interval: float, n: int, poll: float) -
                 emit({"event": "round_failed", "reason": f"unknown command {cmd[:40]!r}"})
         return "signal"
     if schedule == "interval":
-        while not stop.wait(interval):
-            emit(trainer.round())
+        next_round = time.monotonic() + interval
+        while not stop.wait(min(poll, max(0.0, next_round - time.monotonic()))):
+            _check_stdout()
+            if time.monotonic() >= next_round:
+                emit(trainer.round())
+                next_round = time.monotonic() + interval
         return "signal"
     while not stop.is_set():  # every-n
         try:
@@ -264,6 +317,7 @@ def run(trainer: Trainer, schedule: str, interval: float, n: int, poll: float) -
         if due:
             emit(trainer.round())
         else:
+            _check_stdout()
             stop.wait(poll)
     return "signal"
 
@@ -292,12 +346,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="feature schema to train on (default: the running feature code's)")
     ap.add_argument("--poll", type=float, default=0.2, help="seconds between store polls")
     ap.add_argument("--nice", type=int, default=10, help="niceness added (picking first)")
+    ap.add_argument("--max-model-bytes", type=int, default=MAX_MODEL_BYTES,
+                    help="largest model file published and kept (the daemon's cap)")
     ap.add_argument("--log-level", default="info")
     args = ap.parse_args(argv)
     configure(args.log_level, stream=sys.stderr)
     for name, v, lo in (("--interval", args.interval, 1e-3), ("--n", args.n, 1),
                         ("--keep", args.keep, 1), ("--min-samples", args.min_samples, 2),
-                        ("--min-per-class", args.min_per_class, 1), ("--poll", args.poll, 1e-3)):
+                        ("--min-per-class", args.min_per_class, 1), ("--poll", args.poll, 1e-3),
+                        ("--max-model-bytes", args.max_model_bytes, 1)):
         if v < lo:
             ap.error(f"{name}: expected >= {lo}, got {v}")
     schema = args.schema_version if args.schema_version is not None else _default_schema_version()
@@ -311,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     trainer = Trainer(TrainerConfig(db=args.db, models=args.models, schema_version=schema,
                                     min_samples=args.min_samples,
                                     min_per_class=args.min_per_class,
-                                    keep=args.keep, seed=args.seed))
+                                    keep=args.keep, seed=args.seed,
+                                    max_model_bytes=args.max_model_bytes))
 
     def on_signal(signum, _frame):
         trainer.stop.set()
@@ -320,14 +378,22 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     log.info("trainer_started", pid=os.getpid(), schedule=args.schedule, db=str(args.db),
              models=str(args.models), schema_version=schema, last_attempt_id=trainer.last_id)
-    emit({"event": "started", "pid": os.getpid(), "schedule": args.schedule,
-          "schema_version": schema, "last_attempt_id": trainer.last_id})
     try:
+        emit({"event": "started", "pid": os.getpid(), "schedule": args.schedule,
+              "schema_version": schema, "last_attempt_id": trainer.last_id})
         why = run(trainer, args.schedule, args.interval, args.n, args.poll)
+        emit({"event": "stopping", "reason": why})
+    except DaemonGone as e:
+        why = f"daemon gone: {e}"
+    except BrokenPipeError:  # a log line to a stderr that went with the daemon
+        _silence(sys.stderr, 2)
+        why = "daemon gone: stderr closed"
     finally:
         trainer.close()
-    log.info("trainer_stopping", reason=why)
-    emit({"event": "stopping", "reason": why})
+    try:
+        log.info("trainer_stopping", reason=why)
+    except OSError:  # stderr went with the daemon: nothing left to tell
+        _silence(sys.stderr, 2)
     return 0
 
 

@@ -244,7 +244,8 @@ def check_archive(data: bytes, limits: ModelLimits, name: str = "model") -> str 
             "size", f"{name}: {entries} zip directory entries or more, cap {limits.max_members}"
         )
     try:
-        infos = zipfile.ZipFile(io.BytesIO(data)).infolist()
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
     except Exception as e:  # BadZipFile, struct/Unicode/Value errors on hostile bytes
         return f"not a readable zip archive ({type(e).__name__}: {e})"
     if len(infos) > limits.max_members:

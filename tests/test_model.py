@@ -18,7 +18,6 @@ import tracemalloc
 import zipfile
 import zlib
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -529,8 +528,10 @@ def test_the_daemon_serves_the_fallback_when_its_learning_starts(tmp_path):
 
     _five(tmp_path / "models")
     _spoil_current(tmp_path / "models", "bad_model")
-    cfg = SimpleNamespace(models_dir=tmp_path / "models",
-                          learning=SimpleNamespace(schedule="never"))
+    from zenpickd.config import parse
+
+    cfg = parse({"cell": {"state_dir": str(tmp_path)}, "learning": {"schedule": "never"}})
+    assert cfg.models_dir == tmp_path / "models"
     tr = Training(cfg, clock=None, schema_version=SCHEMA, feature_length=F)
 
     async def go():

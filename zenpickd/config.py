@@ -211,6 +211,11 @@ class LearningConfig(_Strict):
     min_samples: int = Field(default=20, ge=2)
     min_per_class: int = Field(default=3, ge=1)
     keep_models: int = Field(default=5, ge=1)
+    max_model_bytes: int = Field(default=32 * 1024**2, ge=1024**2)
+    """Largest model file (on disk and unpacked) the daemon loads and the trainer
+    publishes; refused before a byte is unpacked."""
+    max_model_members: int = Field(default=2048, ge=16)
+    """Most members a model archive may have."""
     lockstep: bool = False
     """Pause picking while a round trains (for simulated clocks, which run
     faster than the trainer)."""

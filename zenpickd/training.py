@@ -24,11 +24,14 @@ log = get_logger("zenpickd.training")
 class Training:
     def __init__(self, cfg, clock, schema_version: int, feature_length: int,
                  stderr=None) -> None:
-        from zenpickd.learning.model import ModelWatcher
+        from zenpickd.learning.model import ModelLimits, ModelWatcher
 
         self.cfg, self.lc, self.clock = cfg, cfg.learning, clock
         self.schema_version, self.feature_length = int(schema_version), int(feature_length)
-        self.models = ModelWatcher(cfg.models_dir, self.schema_version, self.feature_length)
+        self.models = ModelWatcher(
+            cfg.models_dir, self.schema_version, self.feature_length,
+            limits=ModelLimits(max_bytes=self.lc.max_model_bytes,
+                               max_members=self.lc.max_model_members))
         self.trainer: TrainerLink | None = None
         self.stderr = stderr
         self.swaps = 0
@@ -50,7 +53,8 @@ class Training:
         self.trainer = TrainerLink(
             db=self.cfg.db_path, models=self.cfg.models_dir, schema_version=self.schema_version,
             min_samples=self.lc.min_samples, min_per_class=self.lc.min_per_class,
-            keep=self.lc.keep_models, on_published=self.on_published, stderr=self.stderr)
+            keep=self.lc.keep_models, on_published=self.on_published, stderr=self.stderr,
+            max_model_bytes=self.lc.max_model_bytes)
         spawn(self.trainer.run(), "trainer")
 
     def current(self):
@@ -116,6 +120,7 @@ class Training:
             "last_round": (self.last_round or {}).get("event"),
             "last_failure": self.last_failure,
             "model_refused": None if refusal is None else str(refusal),
+            "model_skipped": {str(f): str(e) for f, e in self.models.skipped.items()},
         }
 
     async def close(self) -> None:

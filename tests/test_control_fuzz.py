@@ -52,16 +52,12 @@ def _limits(pid: int) -> int:
     raise AssertionError("no open-file limit")
 
 
-#: What pybullet's C library prints on stdout when the sim world starts (not a log record).
-PYBULLET_BANNER = (b"pybullet build time:", b"argv[0]=")
-
-
 def _log_records(path: Path, start: int = 0) -> list[dict]:
-    """Every line from ``start`` on, each of which must be JSON."""
+    """Every line from ``start`` on, each of which must be JSON (pybullet's C banner
+    included: drivers/sim/quiet.py keeps it out)."""
     with open(path, "rb") as f:
         f.seek(start)
-        return [json.loads(line) for line in f.read().splitlines()
-                if not line.startswith(PYBULLET_BANNER)]
+        return [json.loads(line) for line in f.read().splitlines()]
 
 
 def test_idle_connections_beyond_the_file_limit_leave_the_cell_picking(daemon):

@@ -265,3 +265,22 @@ def test_ctrl_c_while_waiting_is_130_without_a_traceback(fake):
     out, err = p.communicate(timeout=30)
     assert p.returncode == ctl.EXIT_INTERRUPTED, err
     assert json.loads(out)["error"]["kind"] == "interrupted" and "Traceback" not in err
+
+
+def test_the_status_text_shows_fault_latches_training_failure_and_disk():
+    from zenpickd.ctl import _fmt_status
+
+    text = _fmt_status({
+        "state": "fault", "mode": "continuous", "homed": False, "picks": 3, "successes": 1,
+        "fault": "e-stop active", "trainer": "running",
+        "training": {"last_failure": {"event": "round_failed", "reason": "disk I/O error"},
+                     "model_refused": "model refused by check 'size'"},
+        "disk": {"warning": "400 MB free on /var/lib/zenpickd < disk.pause_free 512 MB"},
+        "drivers": {"gantry": {"state": "ok", "detail": "", "latched": "e-stop active"}},
+    })
+    assert "gantry NOT HOMED" in text
+    assert "fault     e-stop active  (`zenpickctl estop-reset`" in text
+    assert "training  last failure: disk I/O error" in text
+    assert "training  model refused: model refused by check 'size'" in text
+    assert "disk      400 MB free" in text
+    assert "gantry    ok  [stop latched: e-stop active]" in text

@@ -155,6 +155,7 @@ class Cell(RuleBasedStateMachine):
         finally:
             self.loop.close()
             asyncio.set_event_loop(None)
+            logs.configure("info")        # as the other tests expect it
             shutil.rmtree(self.tmp, ignore_errors=True)
 
 

@@ -65,11 +65,21 @@ def _fmt_status(s: dict) -> str:
     else:
         lines.append("model     none (stage-1 random handles)")
     lines.append(f"trainer   {s.get('trainer')}")
+    tr = s.get("training") or {}
+    fail = tr.get("last_failure") if isinstance(tr, dict) else None
+    if isinstance(fail, dict):
+        lines.append(f"training  last failure: {fail.get('reason') or fail.get('event')}")
+    if isinstance(tr, dict) and tr.get("model_refused"):
+        lines.append(f"training  model refused: {tr['model_refused']}")
     if s.get("fault"):
-        lines.append(f"fault     {s['fault']}")
+        lines.append(f"fault     {s['fault']}  (`zenpickctl estop-reset` once the cause is gone)")
+    disk = s.get("disk") or {}
+    if isinstance(disk, dict) and disk.get("warning"):
+        lines.append(f"disk      {disk['warning']}")
     for name, h in (s.get("drivers") or {}).items():
         detail = f"  {h.get('detail')}" if h.get("detail") else ""
-        lines.append(f"{name:<9} {h.get('state')}{detail}")
+        latched = f"  [stop latched: {h['latched']}]" if h.get("latched") else ""
+        lines.append(f"{name:<9} {h.get('state')}{detail}{latched}")
     return "\n".join(lines)
 
 

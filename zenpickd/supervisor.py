@@ -385,9 +385,9 @@ class Supervisor:
             self._picking.stop_requested = True
             self._picking.wake()
             await asyncio.wait({self._job_task}, timeout=10.0)
+        await self._cancel_job()        # any other job: halted and ended while it still owns
         if self.state.machine is not Machine.STOPPING:
             self.state.apply("shutdown")
-        await self._cancel_job()
         # cancel again until they end: Python 3.11's wait_for can swallow a cancel
         # that arrives as the awaited call completes (a monitor would keep polling)
         pending = set(self._tasks)
@@ -627,6 +627,8 @@ class Supervisor:
             "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
             "disk": None if self.disk is None else {"free_bytes": self.disk.free,
                                                     "warning": self.disk.warning},
+            "control": {"connections": self.control.connections,
+                        "refused": dict(self.control.counts)},
         }
 
     async def rpc_start(self) -> dict:

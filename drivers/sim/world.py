@@ -29,9 +29,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
-from pybullet_utils import bullet_client
 from scipy.spatial import ConvexHull
+
+from drivers.sim.quiet import stdout_silenced
+
+with stdout_silenced():            # its build banner is no log line
+    import pybullet as p
+    from pybullet_utils import bullet_client
 
 from drivers.camera.base import Intrinsics
 from drivers.sim.config import WorldConfig
@@ -140,7 +144,9 @@ class World:
         r_drop, r_cam, r_sens, r_grasp = (np.random.default_rng(s) for s in ss.spawn(4))
         self._rng_drop, self._rng_cam = r_drop, r_cam
         self._rng_sens, self._rng_grasp = r_sens, r_grasp
-        self._pb = bullet_client.BulletClient(connection_mode=p.GUI if cfg.gui else p.DIRECT)
+        with stdout_silenced():    # pybullet's C code prints: not a log line
+            self._pb = bullet_client.BulletClient(
+                connection_mode=p.GUI if cfg.gui else p.DIRECT)
         pb = self._pb
         pb.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt,
                                      numSolverIterations=cfg.solver_iterations,

@@ -52,8 +52,11 @@ def test_safe_stop_in_every_phase_leaves_no_motion_after_it(tmp_path, phase, del
             lambda t: at_fault.append(len(world.commands)) if t.request == "fault" else None)
         loop = asyncio.get_running_loop()
 
+        armed = [True]
+
         def inject(p):
-            if p is phase and not at_fault:
+            if p is phase and armed[0]:      # once: a second decision may begin within delay
+                armed[0] = False
                 loop.call_later(delay, lambda: loop.create_task(
                     sup.safe_stop(f"injected in {p.value}")))
 

@@ -87,3 +87,13 @@ def test_a_rule_across_keys_names_them_without_printing_the_config():
     assert "gripper_geometry.max_opening = 0.8: must be < 2 x gripper_geometry.finger_length" \
         in msg
     assert "secret-cell" not in msg and len(msg) < 200
+
+
+@pytest.mark.parametrize("zr, key", [([0.05, 0.79], "calibration.z_range[1] = 0.79: the gantry "
+                                                    "would go to 0.82 m"),
+                                     ([0.02, 0.3], "calibration.z_range[0] = 0.02: the sphere's "
+                                                   "bottom would be -0.005 m")])
+def test_the_calibration_volume_counts_the_sphere(zr, key):
+    with pytest.raises(ConfigError) as e:
+        parse({"calibration": {"z_range": zr}})
+    assert key in str(e.value)

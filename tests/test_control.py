@@ -212,13 +212,12 @@ def test_malformed_requests_get_jsonrpc_errors_and_server_survives(served):
                        b'{"jsonrpc": "1.0", "id": 10, "method": "status"}\n'
                        b'{"jsonrpc": "2.0", "id": 11, "method": "boom"}\n'
                        b'{"jsonrpc": "2.0", "id": NaN, "method": "status"}\n'
-                       b'{"jsonrpc": "2.0", "id": ' + b"9" * 5000 + b', "method": "status"}\n'
                        b'{"jsonrpc": "2.0", "id": {"a": 1}, "method": "status"}\n'
                        b'\xff\xfe\x00garbage\n'
                        b'{"jsonrpc": "2.0", "id": 12, "method": "status"}\n')
     assert _codes(replies) == [PARSE_ERROR, INVALID_REQUEST, METHOD_NOT_FOUND, INVALID_PARAMS,
                                INVALID_PARAMS, INVALID_REQUEST, INTERNAL_ERROR, PARSE_ERROR,
-                               PARSE_ERROR, INVALID_REQUEST, PARSE_ERROR, None]
+                               INVALID_REQUEST, PARSE_ERROR, None]
     assert replies[-1]["id"] == 12 and replies[-1]["result"]["state"] == "idle"
     assert [r["id"] for r in replies[:4]] == [None, None, 7, 8]
     # the failing method's traceback is one event, with the exception attached
@@ -487,7 +486,7 @@ def test_a_thousand_connections_leave_no_file_open(served):
 
 # -- logs ---------------------------------------------------------------------------------------
 def test_refusals_are_logged_once_per_kind_and_interval_with_a_count(served):
-    s = served(log_interval=0.5)
+    s = served(log_interval=0.5, max_rate=100_000.0)   # all within one window
     bad = b"{nope\n" * 300 + b'{"jsonrpc": "2.0", "id": 1, "method": "x"}\n' * 300
     with capture_logs() as logs:
         replies = _raw(s.path, bad)

@@ -122,7 +122,7 @@ def test_bounded_fuzz_keeps_the_cell_picking_and_leaves_no_file_open(daemon):
     # every request that can be answered got its JSON-RPC error, nothing else
     expected = {"garbage": {"-32700", "-32600"}, "bad_json": {"-32700"},
                 "invalid": {"-32600"}, "bad_params": {"-32602"}, "unknown": {"-32601"},
-                "deep": {"-32600"}, "long": {"-32600"}}
+                "deep": {"-32600"}, "wide": {"-32602"}, "long": {"-32600"}}
     for kind, codes in expected.items():
         assert set(ans[kind]) <= codes, (kind, ans[kind])
         assert sum(ans[kind].values()) == req[kind], (kind, ans[kind])
@@ -136,6 +136,9 @@ def test_bounded_fuzz_keeps_the_cell_picking_and_leaves_no_file_open(daemon):
     # the daemon held
     assert all(probe.held(fig).values()), probe.held(fig)
     assert fig["status"]["max_latency_s"] < 2.0, fig["status"]
+    # nothing a client sends holds the loop the drives' heartbeats share for long: well
+    # under a CANopen drive's 0.2 s dead-man (0.78 s before the control work was bounded)
+    assert fig["status"]["max_loop_lag_s"] < 0.2, fig["status"]
     assert fig["fd"]["peak"] <= fig["fd"]["before"] + CAP + 8, fig["fd"]
     assert fig["log_bytes"] < 64_000 and fig["log_lines_not_json"] == 0
     # RSS: only a gross leak is caught here; a young daemon still grows by itself

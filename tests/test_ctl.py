@@ -284,3 +284,13 @@ def test_the_status_text_shows_fault_latches_training_failure_and_disk():
     assert "training  model refused: model refused by check 'size'" in text
     assert "disk      400 MB free" in text
     assert "gantry    ok  [stop latched: e-stop active]" in text
+
+
+def test_an_overflowing_timeout_is_a_usage_error_and_json_help_is_json(capsys):
+    from zenpickd.ctl import main
+
+    assert main(["--json", "--timeout", "1e308", "status"]) == 2
+    out = json.loads(capsys.readouterr().out)
+    assert out["error"]["exit"] == 2
+    assert main(["--json", "--help"]) == 0
+    assert "zenpickctl" in json.loads(capsys.readouterr().out)["help"]

@@ -126,3 +126,38 @@ def test_the_calibration_file_keeps_its_image_size(tmp_path):
     ProjectiveCalibration(matrix=np.eye(4), rms=0.001, max_residual=0.002,
                           image_size=(480, 640)).save(p)
     assert ProjectiveCalibration.load(p).image_size == (480, 640)
+
+
+def test_a_frame_blind_over_the_belt_is_refused_after_projection():
+    from zenpickd.perception.frames import heightmap_check
+
+    unknown = np.zeros((200, 300), bool)
+    assert heightmap_check(unknown, LIM) == ""
+    unknown[:, :160] = True                       # 53 % of the grid unknown
+    assert "53 % of the working area is unknown" in heightmap_check(unknown, LIM)
+
+
+def test_the_daemon_treats_a_belt_it_cannot_see_as_a_bad_frame(tmp_path):
+    """Valid pixels around, none over the belt: the heightmap is mostly unknown;
+    nothing is attempted and clean mode does not advance the belt unseen."""
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, cell={"mode": "clean"},
+                                          frames={"fault_after": 5})
+        run = await _up(sup)
+        plan = sup.planner.plan
+
+        def blind(depth, model, rng):
+            p = plan(depth, model, rng)
+            p.unknown = np.ones((200, 300), bool)
+            return p
+
+        sup.planner.plan = blind
+        belt0 = world.belt_position
+        await sup.rpc_start()
+        await _until(lambda: sup.state.label == "fault", "fault after 5 blind frames")
+        assert "of the working area is unknown" in sup.fault
+        assert sup.stats.total_attempts == 0 and world.belt_position == belt0
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from cellkit import kinematic_supervisor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,3 +57,41 @@ def test_a_grid_the_calibrated_camera_does_not_see_exits_2(tmp_path, capsys):
     assert asyncio.run(main()) == 2
     err = capsys.readouterr().err
     assert "zenpickd: cannot start: grid: only 0 % of the grid's belt area" in err
+
+
+def _zenpickd(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "zenpickd", *args], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+
+
+@pytest.mark.parametrize("case", ["directory", "not-utf8"])
+def test_an_unreadable_config_exits_2_in_one_line(tmp_path, case):
+    path = tmp_path / "zenpickd.toml"
+    if case == "directory":
+        path.mkdir()
+        want = "is a directory, not a config file"
+    else:
+        path.write_bytes(b'[cell]\nname = "\xff\xfe"\n')
+        want = "not UTF-8 text"
+    r = _zenpickd("--config", str(path))
+    assert r.returncode == 2
+    assert want in r.stderr and "Traceback" not in r.stderr, r.stderr[-1500:]
+
+
+def test_a_missing_object_mix_exits_2_naming_the_key(tmp_path):
+    r = _run(tmp_path, f"cell.state_dir='{tmp_path / 's'}'",
+             f"sim.objects_file='{tmp_path / 'nonexistent.toml'}'")
+    assert r.returncode == 2
+    assert "zenpickd: cannot start: sim.objects_file: object mix" in r.stderr, r.stderr[-1500:]
+    assert "Traceback" not in r.stderr + r.stdout
+
+
+def test_a_corrupt_attempt_store_exits_2_naming_it(tmp_path):
+    state = tmp_path / "s"
+    state.mkdir()
+    (state / "attempts.sqlite").write_bytes(b"this is not a database" * 100)
+    r = _run(tmp_path, f"cell.state_dir='{state}'")
+    assert r.returncode == 2
+    assert f"zenpickd: cannot start: attempt store {state / 'attempts.sqlite'}" in r.stderr, \
+        r.stderr[-1500:]
+    assert "Traceback" not in r.stderr + r.stdout

@@ -483,3 +483,58 @@ def test_every_numba_kernel_releases_the_gil():
                 kernels.append((m.name, name, obj.targetoptions.get("nogil", False)))
     assert len(kernels) >= 10
     assert [k for k in kernels if not k[2]] == []
+
+
+def test_a_store_that_fails_keeps_the_attempt_pauses_and_stores_it_on_resume(tmp_path):
+    import sqlite3
+
+    async def main():
+        sup, _ = kinematic_supervisor(tmp_path, p_hold=1.0)
+        run = await _up(sup)
+        await sup.rpc_start()
+        await _until(lambda: sup.stats.picks >= 1, "a pick")
+        real = sup.store.record
+        full = [True]
+
+        def record(att):
+            if full[0]:
+                raise sqlite3.OperationalError("database or disk is full")
+            return real(att)
+
+        sup.store.record = record
+        await _until(lambda: sup.state.label == "paused", "paused by the store failure")
+        st = await sup.rpc_status()
+        assert st["store"]["held_in_memory"] >= 1
+        assert "disk is full" in st["store"]["failure"]
+        held = st["store"]["held_in_memory"]
+        from zenpickd.control import RpcError
+        with pytest.raises(RpcError, match=r"resume refused: the attempt store still fails"):
+            await sup.rpc_resume()
+        stored = await sup.in_store(sup.store.count)
+        full[0] = False                                  # space again
+        assert (await sup.rpc_resume())["state"] == "picking"
+        assert await sup.in_store(sup.store.count) >= stored + held     # nothing lost
+        await sup.rpc_stop()
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())
+
+
+def test_disk_below_the_warning_level_warns_and_picking_goes_on(tmp_path):
+    async def main():
+        sup, _ = kinematic_supervisor(tmp_path, disk={"period": 0.05})
+        run = await _up(sup)
+        sup.disk.warn_free, sup.disk.pause_free = 2**62, 0
+        await sup.rpc_start()
+        await _until(lambda: sup.disk.warning is not None, "the warning")
+        n = sup.stats.picks
+        await _until(lambda: sup.stats.picks >= n + 3, "picking goes on")
+        st = await sup.rpc_status()
+        assert st["state"] == "picking" and "< disk.warn_free" in st["disk"]["warning"]
+        assert "paused" not in st["disk"]["warning"]
+        await sup.rpc_stop()
+        sup.request_stop()
+        await run
+
+    asyncio.run(main())

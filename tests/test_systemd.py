@@ -50,5 +50,7 @@ def test_unit_has_the_required_settings():
     text = UNIT.read_text()
     for needle in ("Type=notify", "WatchdogSec=", "StateDirectory=zenpickd",
                    "RuntimeDirectory=zenpickd", "ProtectSystem=strict", "NoNewPrivileges=yes",
-                   "User=zenpick", "AF_CAN"):
+                   "User=zenpick", "AF_CAN",
+                   # an exit 2 (unusable config) is final: no restart loop every 5 s
+                   "RestartPreventExitStatus=2"):
         assert needle in text, needle

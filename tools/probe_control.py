@@ -50,12 +50,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "config" / "sim.toml"
 
 FULL = {"garbage": 2000, "bad_json": 2000, "invalid": 1000, "bad_params": 2000,
-        "unknown": 2000, "deep": 500, "long": 20, "half_open": 1500, "idle": 1100,
-        "concurrent": 1000, "pipelined": 20000}
+        "unknown": 2000, "deep": 500, "wide": 1000, "long": 20, "half_open": 1500,
+        "idle": 1100, "concurrent": 1000, "pipelined": 20000}
 QUICK = {"garbage": 150, "bad_json": 150, "invalid": 100, "bad_params": 150, "unknown": 100,
-         "deep": 30, "long": 2, "half_open": 100, "idle": 300, "concurrent": 150,
+         "deep": 30, "wide": 100, "long": 2, "half_open": 100, "idle": 300, "concurrent": 150,
          "pipelined": 2000}
-LINE_KINDS = ("garbage", "bad_json", "invalid", "bad_params", "unknown", "deep")
+LINE_KINDS = ("garbage", "bad_json", "invalid", "bad_params", "unknown", "deep", "wide")
 BATCH = 50
 
 
@@ -262,7 +262,7 @@ def make_lines(kind: str, n: int, rng: random.Random) -> list[bytes]:
             cut = good[:rng.randint(1, len(good) - 1)]
             out.append(rng.choice([cut, good.replace('"', "'"), good[:-1] + ",}",
                                    '{"jsonrpc": "2.0", "id": NaN, "method": "status"}',
-                                   '{"id": ' + "9" * 5000 + "}", good.replace(":", "=", 1),
+                                   good.replace(":", "=", 1),
                                    "\ufeff" + good[1:]]).encode())
         elif kind == "invalid":
             out.append(json.dumps(rng.choice([
@@ -283,7 +283,7 @@ def make_lines(kind: str, n: int, rng: random.Random) -> list[bytes]:
                 _req("model", 7, i)])).encode())
         elif kind == "unknown":
             name = rng.choice(["fly", "rpc.discover", "__init__", "_shutdown", "status ",
-                               "STATUS", "", "x" * rng.randint(1, 5000),
+                               "STATUS", "", "x" * rng.randint(1, 3000),
                                "".join(chr(rng.randint(32, 0x2FFF)) for _ in range(20))])
             out.append(json.dumps(_req(name, {}, i)).encode())
         elif kind == "deep":
@@ -291,7 +291,12 @@ def make_lines(kind: str, n: int, rng: random.Random) -> list[bytes]:
             out.append(rng.choice([
                 b'{"jsonrpc": "2.0", "id": 1, "method": "mode", "params": {"mode": '
                 + b"[" * d + b"]" * d + b"}}",
-                b"[" * d + b"]" * d, b'{"a": ' * d + b"1" + b"}" * d, b"[" * d]))
+                b"[" * d + b"]" * d, b'{"a": ' * (d // 2) + b"1" + b"}" * (d // 2),
+                b"[" * d]))                   # all under the 4 kB line limit
+        elif kind == "wide":                  # shallow, wide, just under the line limit:
+            n = rng.randint(900, 1000)         # the most parsing a line can cost
+            out.append(b'{"jsonrpc": "2.0", "id": 1, "method": "status", "params": {"a": ['
+                       + b",".join([b"[]"] * n) + b"]}}")
         else:
             raise ValueError(kind)
     return out
@@ -468,6 +473,7 @@ class Watch(threading.Thread):
         super().__init__(daemon=True)
         self.path, self.pid, self.period = path, pid, period
         self.latencies: list[float] = []
+        self.loop_lags: list[float] = []      # the daemon's own loop-lag figure, per status
         self.failures: Counter = Counter()
         self.last: dict | None = None
         self.fd_peak = 0
@@ -484,6 +490,7 @@ class Watch(threading.Thread):
             try:
                 self.last = client.call("status")
                 self.latencies.append(time.monotonic() - t0)
+                self.loop_lags.append(float(self.last.get("loop_lag_s") or 0.0))
             except RpcError as err:
                 self.failures[f"rpc {err.code}"] += 1
             except Exception as err:
@@ -611,7 +618,9 @@ def probe(path: str, pid: int, log: Path | None, counts: dict[str, int], seed: i
         "status": {"calls": len(lat) + sum(watch.failures.values()),
                    "failed": dict(watch.failures),
                    "max_latency_s": round(max(lat), 4) if lat else None,
-                   "median_latency_s": round(statistics.median(lat), 4) if lat else None},
+                   "median_latency_s": round(statistics.median(lat), 4) if lat else None,
+                   "max_loop_lag_s": round(max(watch.loop_lags), 4) if watch.loop_lags
+                   else None},
         "fd": {"before": fd0, "peak": watch.fd_peak, "after": fd1, "back": fd_back},
         "rss_kb": {"before": rss0, "after": rss1,
                    "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2)

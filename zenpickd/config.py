@@ -183,6 +183,9 @@ class FramesConfig(_Strict):
     min_range: float = Field(default=0.4, gt=0.0)
     max_range: float = Field(default=4.0, gt=0.0, lt=100.0)
     min_valid: float = Field(default=0.3, gt=0.0, le=1.0)
+    max_unknown: float = Field(default=0.5, gt=0.0, le=1.0)
+    """The most of the grid a usable frame may leave unknown (the sim: 1 % on an empty
+    belt, 16 % under a dense 80-object pile)."""
     fault_after: int = Field(default=50, ge=1)
 
     @model_validator(mode="after")
@@ -250,12 +253,15 @@ class ControlConfig(_Strict):
     """A request line must be complete this long after its first byte (s)."""
     write_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
     """A client that does not take a reply for this long is closed (s)."""
-    line_limit: int = Field(default=65536, ge=1024, le=1 << 24)
+    line_limit: int = Field(default=4096, ge=1024, le=1 << 24)
     """Longest request line, bytes."""
     max_depth: int = Field(default=32, ge=2, le=200)
     """Deepest nesting of arrays and objects in a request."""
     log_interval: float = Field(default=10.0, gt=0.0, le=3600.0)
     """Refusals of one kind are logged at most once per interval (s), with a count."""
+    max_rate: float = Field(default=400.0, ge=10.0, le=100_000.0)
+    """Requests per second all clients together are served at most (a 4 kB line
+    costs the loop ~0.25 ms: 400/s bound the control work to ~10 % of the loop)."""
 
     @field_validator("socket")
     @classmethod
@@ -367,6 +373,17 @@ def _check_geometry(cfg: Config) -> None:
             raise ValueError(f"calibration.{key} = [{lo:g}, {hi:g}]: need min < max")
         inside(f"calibration.{key}[0]", axis, lo)
         inside(f"calibration.{key}[1]", axis, hi)
+    # z_range holds sphere centres: the gantry goes radius + 5 mm higher (the sphere
+    # hangs below the closed tips), and the sphere's bottom stays 1 cm above the belt
+    r = cfg.calibration.sphere_radius
+    zlo, zhi = cfg.calibration.z_range
+    if zhi + r + 0.005 > tr.z[1] + 1e-9:
+        raise ValueError(f"calibration.z_range[1] = {zhi:g}: the gantry would go to "
+                         f"{zhi + r + 0.005:g} m (sphere radius + 5 mm above), over "
+                         f"gantry.travel.z {tr.z[1]:g}")
+    if zlo - r < 0.01 - 1e-9:
+        raise ValueError(f"calibration.z_range[0] = {zlo:g}: the sphere's bottom would be "
+                         f"{zlo - r:.3f} m above the belt, need >= 0.01 m")
 
 
 def _describe(err: ValidationError, data: dict) -> str:
@@ -398,9 +415,15 @@ def load(path: str | os.PathLike, overrides: dict | None = None) -> Config:
     """Read and validate a TOML config file; raise ConfigError naming key and value."""
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such config file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, not a config file") from None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read the config file: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p}: not UTF-8 text ({err.reason} at byte {err.start})") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from None
     data = _resolve_paths(data, p.parent)

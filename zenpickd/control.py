@@ -160,6 +160,8 @@ class ControlServer:
         self._tasks: set[asyncio.Task] = set()    # one per connection, until it has ended
         self._spare: int | None = None            # a file descriptor held for EMFILE
         self.limited = RateLimited(log, self.settings.log_interval, burst=1)
+        self._turn = asyncio.Lock()        # one request parsed at a time (see handle_line)
+        self._tokens, self._filled = self.settings.max_rate / 10.0, time.monotonic()
         self.commands_log = RateLimited(log, self.settings.log_interval, burst=20)
         self.counts: dict[str, int] = {}
         """Refusals by kind since start (also in the log)."""
@@ -362,6 +364,7 @@ class ControlServer:
                     *lines, buf = buf.split(b"\n")
                     c.waiting = None
                     for line in lines:
+                        await self._pace()
                         if not await self._line(c, line):
                             return
                         await asyncio.sleep(0)   # other tasks (the drives' heartbeats) first
@@ -379,6 +382,21 @@ class ControlServer:
                          exc_info=err, **c.peer.fields())
         finally:
             self._close(c)
+
+    async def _pace(self) -> None:
+        """A token bucket over all connections: at most ``max_rate`` requests a second
+        (bursts of a tenth of that); a client over it waits, the loop does not."""
+        rate = self.settings.max_rate
+        now = time.monotonic()
+        self._tokens = min(rate / 10.0, self._tokens + (now - self._filled) * rate)
+        self._filled = now
+        if self._tokens < 1.0:
+            wait = (1.0 - self._tokens) / rate
+            self._tokens = 0.0
+            self._filled = now + wait
+            await asyncio.sleep(wait)
+        else:
+            self._tokens -= 1.0
 
     async def _line(self, c: _Conn, line: bytes) -> bool:
         """Answer one request line; False when the connection is to end."""
@@ -412,9 +430,11 @@ class ControlServer:
             n = 0
         if n == len(data):
             return True
+        c.waiting = time.monotonic()     # waiting for its client to read: may be evicted
         try:
             await asyncio.wait_for(asyncio.get_running_loop().sock_sendall(c.sock, data[n:]),
                                    self.settings.write_timeout)
+            c.waiting = None
         except TimeoutError:
             self._refuse("write_timeout", c.peer,
                          f"reply not taken within {self.settings.write_timeout:g} s")
@@ -459,27 +479,38 @@ class ControlServer:
             self._refuse("line_too_long", peer, f"> {s.line_limit} bytes")
             return _error(None, INVALID_REQUEST, f"request line longer than {s.line_limit} "
                                                  "bytes")
+        # one request is parsed at a time, each in its own turn of the loop: many clients
+        # sending at once cannot hold the loop (the drives' heartbeats) for long
+        async with self._turn:
+            req, refusal = self._parse(line, peer)
+        if refusal is not None:
+            return refusal
+        reply = await self._call(req, peer)
+        return None if "id" not in req else reply   # a notification gets no reply at all
+
+    def _parse(self, line: bytes, peer: Peer | None) -> tuple[dict | None, dict | None]:
+        """(request, None) or (None, the error reply)."""
+        s = self.settings
         if too_deep(line, s.max_depth):
             self._refuse("too_deep", peer, f"> {s.max_depth} levels")
-            return _error(None, INVALID_REQUEST, f"request nested deeper than {s.max_depth} "
-                                                 "levels")
+            return None, _error(None, INVALID_REQUEST, f"request nested deeper than "
+                                                       f"{s.max_depth} levels")
         try:
             req = json.loads(line, parse_constant=_reject_constant)
         except RecursionError:
             self._refuse("too_deep", peer, "parser recursion")
-            return _error(None, INVALID_REQUEST, "request nested too deeply")
+            return None, _error(None, INVALID_REQUEST, "request nested too deeply")
         except ValueError as err:          # JSONDecodeError, bad UTF-8, a 5000-digit number
             self._refuse("parse_error", peer, _short(str(err)))
-            return _error(None, PARSE_ERROR, f"parse error: {_short(str(err))}")
+            return None, _error(None, PARSE_ERROR, f"parse error: {_short(str(err))}")
         if not isinstance(req, dict) or req.get("jsonrpc") != "2.0" or not isinstance(
                 req.get("method"), str) or not _valid_id(req.get("id")):
             rid = req.get("id") if isinstance(req, dict) and _valid_id(req.get("id")) else None
             self._refuse("invalid_request", peer, _short(line[:_SHORT]))
-            return _error(rid, INVALID_REQUEST,
-                          "expected a JSON-RPC 2.0 request object with a method "
-                          "(and an id that is a string, a number or null)")
-        reply = await self._call(req, peer)
-        return None if "id" not in req else reply   # a notification gets no reply at all
+            return None, _error(rid, INVALID_REQUEST,
+                                "expected a JSON-RPC 2.0 request object with a method "
+                                "(and an id that is a string, a number or null)")
+        return req, None
 
     async def _call(self, req: dict, peer: Peer | None) -> dict:
         rid, name = req.get("id"), req["method"]
@@ -527,7 +558,9 @@ class ControlServer:
         else:
             fields["outcome"], fields["code"] = "error", code
             fields["error"] = _short(message)
-        self.commands_log("command", "control_command", level="info", **fields)
+        # limited per caller and method: a busy script cannot hide an operator's reset
+        uid = getattr(peer, "uid", None) if peer else None
+        self.commands_log(f"command:{uid}:{name}", "control_command", level="info", **fields)
 
 
 def _error(rid: Any, code: int, message: str, data: Any = None) -> dict:

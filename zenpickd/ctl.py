@@ -87,13 +87,18 @@ def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f} %"
 
 
+#: The longest --timeout (s): a day; longer overflows socket timeouts.
+MAX_TIMEOUT = 86400.0
+
+
 def _timeout(text: str) -> float:
     try:
         t = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(t) or t <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: need a finite number of seconds > 0")
+    if not math.isfinite(t) or t <= 0 or t > MAX_TIMEOUT:
+        raise argparse.ArgumentTypeError(f"{text!r}: need a number of seconds in (0, "
+                                         f"{MAX_TIMEOUT:g}]")
     return t
 
 
@@ -164,6 +169,9 @@ def _print(text: str, stream) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     out = _Out("--json" in argv)
+    if out.json and ({"-h", "--help"} & set(argv)):   # help as one JSON object, too
+        print(json.dumps({"help": _parser().format_help()}))
+        return EXIT_OK
     try:
         args = _parser().parse_args(argv)
     except SystemExit as e:                  # argparse has printed the usage on stderr

@@ -157,12 +157,13 @@ async def calibrate_job(sup, points: int):
     px, py, pz = cfg.gantry.park
     cal = await run_calibration(
         d.camera, d.gantry, d.gripper, d.plc, d.clock, n=points,
-        out_path=cfg.calibration_path, park=Pose(px, py, pz, 0.0),
+        out_path=None, park=Pose(px, py, pz, 0.0),
         radius=cfg.calibration.sphere_radius, timeout=cfg.picking.phase_timeout,
         fit_in=sup.in_executor, **cfg.calibration_volume())
     why = sup.grid_out_of_view(cal)
-    if why:
-        raise CalibrationError(f"calibrated (saved to {cfg.calibration_path}), but {why}")
+    if why:                  # refused before it replaces the calibration in use
+        raise CalibrationError(f"calibration not saved: {why}")
+    await sup.in_executor(cal.save, cfg.calibration_path)
     sup.calibration = cal
     await sup.build_planner()
     log.info("calibrated", rms_m=cal.rms, max_residual_m=cal.max_residual)

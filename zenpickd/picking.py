@@ -260,6 +260,14 @@ class Picker:
             phases,
         )
         plan_wall = time.perf_counter() - w0
+        unknown = getattr(plan, "unknown", None)
+        if self.frame_limits is not None and unknown is not None:
+            from zenpickd.perception.frames import heightmap_check
+
+            why = heightmap_check(unknown, self.frame_limits)
+            if why:
+                return PickResult("nothing", f"bad_frame: {why}", phases=phases,
+                                  encoder_at_capture=enc0, bad_frame=True)
         choice = plan.choice
         version = getattr(model, "version", None)
         if choice.index is None:

@@ -20,6 +20,7 @@ import asyncio
 import contextlib
 import os
 import signal
+import sqlite3
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -95,6 +96,8 @@ class Supervisor:
         self._ending_job: asyncio.Task | None = None
         self._jobs_started = 0
         self._faults = 0                  # safe stops so far (a reset re-checks it)
+        self._unstored: list = []         # attempts the store refused, kept until it takes them
+        self.store_failure: str | None = None
         self._bring_up_stopped = False
         self._picking: jobs.PickingJob | None = None
         self._safe_stopping = False
@@ -164,7 +167,7 @@ class Supervisor:
                 raise StartupError(f"{what} {d}: not writable by uid {os.getuid()}")
         try:
             await self._open_store()
-        except (StoreError, OSError) as err:
+        except (StoreError, OSError, sqlite3.Error) as err:
             raise StartupError(f"attempt store {cfg.db_path}: {err}") from None
         try:
             await self.control.start()
@@ -276,7 +279,10 @@ class Supervisor:
         log.info("ready", attempts=self.stats.total_attempts, homed=d.gantry.homed,
                  model=self.training.model_info().get("version"))
         if cfg.cell.autostart and not self._bring_up_stopped:
-            await self.rpc_start()
+            try:
+                await self.rpc_start()
+            except RpcError as err:            # e.g. the disk is low: idle, and it says why
+                log.warning("autostart_refused", reason=err.message)
 
     async def _connect_with_backoff(self, name: str, dev, tries: int = 5) -> None:
         delay = 0.2
@@ -355,7 +361,7 @@ class Supervisor:
                              geometry=self.geometry, limits=limits_of(cfg), settings=settings,
                              rng=self.rng, executor=self._perception_pool,
                              frame_limits=FrameLimits(f.min_range, f.max_range, f.min_valid,
-                                                      shape))
+                                                      shape, f.max_unknown))
 
     async def _load_calibration(self) -> None:
         from zenpickd.calibration import CalibrationError, ProjectiveCalibration
@@ -414,6 +420,12 @@ class Supervisor:
         if self.training is not None:
             await self.training.close()
         if self.store is not None:
+            if self._unstored:
+                try:
+                    await self._flush_unstored()
+                except Exception as err:
+                    log.error("attempts_lost_at_shutdown", count=len(self._unstored),
+                              error=str(err))
             await self.in_store(self.store.close)
         await self.control.stop()
         self._perception_pool.shutdown(wait=False, cancel_futures=True)
@@ -577,16 +589,52 @@ class Supervisor:
             if self._picking is not None:
                 self._picking.wake()
 
+    async def _store_held_attempts(self, what: str) -> None:
+        """Store the attempts held in memory first; refuse ``what`` while the store
+        still fails."""
+        if not self._unstored:
+            return
+        from zenpickd.learning.store import StoreError
+
+        try:
+            await self._flush_unstored()
+        except (sqlite3.Error, OSError, StoreError) as err:
+            raise RpcError(REFUSED, f"{what} refused: the attempt store still fails "
+                                    f"({type(err).__name__}: {err}); "
+                                    f"{len(self._unstored)} attempts held in memory") from None
+
     def _refuse_if_disk_low(self, what: str) -> None:
         if self.disk is not None:
             self.disk.check()
             if self.disk.low:
                 raise RpcError(REFUSED, f"{what} refused: {self.disk.warning}")
 
-    async def record(self, res, label: int) -> int:
-        att = jobs.attempt_of(res, label, self.feature_schema, self.devices.clock.now(),
-                              self.mode)
-        return await self.in_store(self.store.record, att)
+    async def record(self, res, label: int) -> int | None:
+        """Store an attempt (its id once committed). When the store fails (a full disk,
+        an I/O error) the attempt — a pick that happened — is kept in memory with any
+        before it, picking pauses at its next safe point, and they are stored first
+        when picking resumes; None then."""
+        from zenpickd.learning.store import StoreError
+
+        self._unstored.append(jobs.attempt_of(res, label, self.feature_schema,
+                                              self.devices.clock.now(), self.mode))
+        try:
+            return await self._flush_unstored()
+        except (sqlite3.Error, OSError, StoreError) as err:
+            self.store_failure = f"{type(err).__name__}: {err}"
+            log.error("attempts_not_stored", error=self.store_failure,
+                      held_in_memory=len(self._unstored))
+            if self.state.job is Job.PICKING and self.state.allowed("pause"):
+                self.state.apply("pause", f"attempt store failed: {self.store_failure}")
+            return None
+
+    async def _flush_unstored(self) -> int | None:
+        ident = None
+        while self._unstored:
+            ident = await self.in_store(self.store.record, self._unstored[0])
+            self._unstored.pop(0)
+        self.store_failure = None
+        return ident
 
     # -- control methods ------------------------------------------------------------------
     def _status_line(self) -> str:
@@ -627,6 +675,7 @@ class Supervisor:
             "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
             "disk": None if self.disk is None else {"free_bytes": self.disk.free,
                                                     "warning": self.disk.warning},
+            "store": {"failure": self.store_failure, "held_in_memory": len(self._unstored)},
             "control": {"connections": self.control.connections,
                         "refused": dict(self.control.counts)},
         }
@@ -637,6 +686,7 @@ class Supervisor:
         st = self.state
         self._check("start")
         self._refuse_if_disk_low("start")
+        await self._store_held_attempts("start")
         if self.planner is None:
             raise RpcError(REFUSED, "not calibrated: run `zenpickctl calibrate` first")
         if st.job is Job.PICKING:
@@ -692,6 +742,7 @@ class Supervisor:
     async def rpc_resume(self) -> dict:
         self._check("resume")
         self._refuse_if_disk_low("resume")
+        await self._store_held_attempts("resume")
         self._request("resume")
         if self._picking is not None:
             self._picking.wake()

@@ -115,7 +115,10 @@ def make_world(cfg: Config):
         wcfg = WorldConfig(gripper=GripperConfig(geometry=geom), limits=limits_of(cfg), **extra)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"sim.world: {err}") from None
-    mix = ObjectMix.load(cfg.sim.objects_file)
+    try:
+        mix = ObjectMix.load(cfg.sim.objects_file)
+    except ValueError as err:
+        raise ConfigError(f"sim.objects_file: {err}") from None
     if cfg.sim.objects is not None:
         mix = mix.model_copy(update={"count": cfg.sim.objects})
     return World(wcfg, seed=cfg.sim.seed, objects=mix)

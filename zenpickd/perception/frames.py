@@ -32,6 +32,10 @@ class FrameLimits:
     max_range: float = 4.0
     min_valid: float = 0.3
     shape: tuple[int, int] | None = None
+    max_unknown: float = 0.5
+    """The most of the working area (grid cells) a usable frame may leave unknown
+    once projected: a frame valid elsewhere but blind over the belt (saturated,
+    occluded) is refused too (``heightmap_check``)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_range < self.max_range < 100.0:
@@ -51,6 +55,16 @@ class FrameCheck:
     reason: str
     depth: np.ndarray | None
     valid: float
+
+
+def heightmap_check(unknown, limits: FrameLimits) -> str:
+    """Why the projected frame is unusable ("" when it is fine): ``unknown`` (ny, nx)
+    bool, the heightmap's unknown mask."""
+    share = float(np.mean(unknown)) if np.size(unknown) else 1.0
+    if share > limits.max_unknown:
+        return (f"{100 * share:.0f} % of the working area is unknown in the depth frame "
+                f"(at most {100 * limits.max_unknown:.0f} %)")
+    return ""
 
 
 def check_frame(depth, limits: FrameLimits) -> FrameCheck:

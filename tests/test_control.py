@@ -486,7 +486,7 @@ def test_a_thousand_connections_leave_no_file_open(served):
 
 # -- logs ---------------------------------------------------------------------------------------
 def test_refusals_are_logged_once_per_kind_and_interval_with_a_count(served):
-    s = served(log_interval=0.5, max_rate=100_000.0)   # all within one window
+    s = served(log_interval=0.5)
     bad = b"{nope\n" * 300 + b'{"jsonrpc": "2.0", "id": 1, "method": "x"}\n' * 300
     with capture_logs() as logs:
         replies = _raw(s.path, bad)
@@ -586,3 +586,4 @@ def test_out_of_file_descriptors_accept_backs_off_and_recovers(tmp_path):
     failed = [e for e in lines if e["event"] == "control_accept_failed"]
     assert len(failed) == 1 and failed[0]["errno"] == "EMFILE"
     assert result["cpu_s"] < 0.5, result["cpu_s"]     # backed off, did not spin
+

@@ -361,6 +361,9 @@ def test_a_stop_during_bring_up_homing_ends_it_and_nothing_starts(tmp_path):
         sup, world = kinematic_supervisor(tmp_path, cell={"autostart": True})
         world.tagger = MOTION_OWNER.get
         world.gantry.position.update({"x": 0.0, "y": 0.0, "z": 0.0})   # far from home
+        # slow axes: homing lasts ~30 simulated s, far longer than the world can step
+        # between two polls of the state below (the steps run as fast as they can)
+        world.gantry.limits = {ax: (0.05, 1.0) for ax in ("x", "y", "z", "yaw")}
         run = asyncio.create_task(sup.run())
         await _until(lambda: sup.state.label == "homing", "bring-up homing")
         await sup.devices.clock.sleep(0.1)

@@ -620,7 +620,9 @@ def probe(path: str, pid: int, log: Path | None, counts: dict[str, int], seed: i
                    "max_latency_s": round(max(lat), 4) if lat else None,
                    "median_latency_s": round(statistics.median(lat), 4) if lat else None,
                    "max_loop_lag_s": round(max(watch.loop_lags), 4) if watch.loop_lags
-                   else None},
+                   else None,
+                   "median_loop_lag_s": round(statistics.median(watch.loop_lags), 4)
+                   if watch.loop_lags else None},
         "fd": {"before": fd0, "peak": watch.fd_peak, "after": fd1, "back": fd_back},
         "rss_kb": {"before": rss0, "after": rss1,
                    "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2)

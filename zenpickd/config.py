@@ -259,9 +259,6 @@ class ControlConfig(_Strict):
     """Deepest nesting of arrays and objects in a request."""
     log_interval: float = Field(default=10.0, gt=0.0, le=3600.0)
     """Refusals of one kind are logged at most once per interval (s), with a count."""
-    max_rate: float = Field(default=400.0, ge=10.0, le=100_000.0)
-    """Requests per second all clients together are served at most (a 4 kB line
-    costs the loop ~0.25 ms: 400/s bound the control work to ~10 % of the loop)."""
 
     @field_validator("socket")
     @classmethod

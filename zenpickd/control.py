@@ -161,7 +161,6 @@ class ControlServer:
         self._spare: int | None = None            # a file descriptor held for EMFILE
         self.limited = RateLimited(log, self.settings.log_interval, burst=1)
         self._turn = asyncio.Lock()        # one request parsed at a time (see handle_line)
-        self._tokens, self._filled = self.settings.max_rate / 10.0, time.monotonic()
         self.commands_log = RateLimited(log, self.settings.log_interval, burst=20)
         self.counts: dict[str, int] = {}
         """Refusals by kind since start (also in the log)."""
@@ -364,7 +363,6 @@ class ControlServer:
                     *lines, buf = buf.split(b"\n")
                     c.waiting = None
                     for line in lines:
-                        await self._pace()
                         if not await self._line(c, line):
                             return
                         await asyncio.sleep(0)   # other tasks (the drives' heartbeats) first
@@ -382,21 +380,6 @@ class ControlServer:
                          exc_info=err, **c.peer.fields())
         finally:
             self._close(c)
-
-    async def _pace(self) -> None:
-        """A token bucket over all connections: at most ``max_rate`` requests a second
-        (bursts of a tenth of that); a client over it waits, the loop does not."""
-        rate = self.settings.max_rate
-        now = time.monotonic()
-        self._tokens = min(rate / 10.0, self._tokens + (now - self._filled) * rate)
-        self._filled = now
-        if self._tokens < 1.0:
-            wait = (1.0 - self._tokens) / rate
-            self._tokens = 0.0
-            self._filled = now + wait
-            await asyncio.sleep(wait)
-        else:
-            self._tokens -= 1.0
 
     async def _line(self, c: _Conn, line: bytes) -> bool:
         """Answer one request line; False when the connection is to end."""

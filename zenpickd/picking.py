@@ -363,6 +363,8 @@ class Picker:
         finally:
             if not move.done():             # an error above: do not leave it running
                 move.cancel()
+            elif not move.cancelled():
+                move.exception()            # retrieved: the error above is the one raised
         lowest = min(lowest, await self.gripper.opening())
         self._opening = asyncio.ensure_future(
             self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout))

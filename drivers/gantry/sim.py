@@ -40,12 +40,9 @@ class SimGantry(Gantry):
 
     async def _home(self, timeout: float) -> None:
         self._check_ready()
+        self._homed = False             # as the wire backends: homed only once it is done
+        await self._run(self.world.config.park, 1.0, timeout)
         self._homed = True
-        try:
-            await self._run(self.world.config.park, 1.0, timeout)
-        except DeviceError:
-            self._homed = False
-            raise
 
     async def _move_to(self, pose: Pose, speed: float, timeout: float) -> Pose:
         self._check_ready()

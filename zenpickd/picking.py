@@ -188,8 +188,10 @@ class Picker:
         t0 = self.clock.now()
         try:
             # the drivers enforce phase_timeout on their own clock; this wall
-            # bound only catches a driver that does not return at all
-            return await asyncio.wait_for(coro, timeout=self.s.phase_timeout * 20 + 30)
+            # bound only catches a driver that does not return at all. In this task,
+            # not wait_for's: a cancel that meets the phase's own error loses neither
+            async with asyncio.timeout(self.s.phase_timeout * 20 + 30):
+                return await coro
         except TimeoutError:
             raise PhaseTimeout(phase, self.s.phase_timeout) from None
         finally:

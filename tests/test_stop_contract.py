@@ -235,12 +235,15 @@ def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
         sup.state.listeners.append(
             lambda t: seen.append(len(log)) if t.request == "fault" else None)
         loop = asyncio.get_running_loop()
-        sup.picker.on_phase.append(lambda p: p is phase and not seen and loop.create_task(
-            sup.safe_stop(f"injected in {p.value}")))
+        stops: list[asyncio.Task] = []
+        sup.picker.on_phase.append(lambda p: p is phase and not stops and stops.append(
+            loop.create_task(sup.safe_stop(f"injected in {p.value}"))))
         await sup.rpc_start()
         # a pick that never reaches the phase (nothing held) just goes on to the next
         await _until(lambda: seen, f"a fault in {phase.value}", 150)
         await _until(lambda: sup._job_task is None, "the job to end")
+        # the halt lands at the end of the world step in flight (the lockstep's grain)
+        await stops[0]
         n = seen[0]
         with world.lock:
             pose = dict(world.gantry.position)

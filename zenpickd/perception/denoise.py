@@ -15,24 +15,39 @@ __all__ = ["median3"]
 
 @numba.njit(cache=True, nogil=True)
 def _median3(src, dst):  # pragma: no cover - compiled
+    """3 x 3 median by sorted columns: with each column's three cells sorted
+    (lo <= mid <= hi), the median of the nine is the median of (the highest
+    lo, the median of the mids, the lowest hi) of the three columns. Rows
+    and columns past the edge repeat the edge. Branch-free min/max only."""
     ny, nx = src.shape
-    w = np.empty(9, src.dtype)
+    lo = np.empty(nx, src.dtype)
+    mid = np.empty(nx, src.dtype)
+    hi = np.empty(nx, src.dtype)
     for i in range(ny):
+        up = src[max(i - 1, 0)]
+        me = src[i]
+        dn = src[min(i + 1, ny - 1)]
         for j in range(nx):
-            k = 0
-            for di in range(-1, 2):
-                ii = min(max(i + di, 0), ny - 1)
-                for dj in range(-1, 2):
-                    jj = min(max(j + dj, 0), nx - 1)
-                    v = src[ii, jj]
-                    # insertion into the sorted prefix w[:k]
-                    m = k
-                    while m > 0 and w[m - 1] > v:
-                        w[m] = w[m - 1]
-                        m -= 1
-                    w[m] = v
-                    k += 1
-            dst[i, j] = w[4]
+            a = up[j]
+            b = me[j]
+            c = dn[j]
+            mn = min(a, b)
+            mx = max(a, b)
+            lo[j] = min(mn, c)
+            hi[j] = max(mx, c)
+            mid[j] = max(mn, min(mx, c))
+        for j in range(nx):
+            jl = max(j - 1, 0)
+            jr = min(j + 1, nx - 1)
+            p = max(max(lo[jl], lo[j]), lo[jr])
+            r = min(min(hi[jl], hi[j]), hi[jr])
+            a = mid[jl]
+            b = mid[j]
+            c = mid[jr]
+            q = max(min(a, b), min(max(a, b), c))
+            mn = min(p, q)
+            mx = max(p, q)
+            dst[i, j] = max(mn, min(mx, r))
 
 
 def median3(hm) -> np.ndarray:

@@ -37,7 +37,7 @@ import numpy as np
 
 from zenpickd.perception.grid import Grid
 from zenpickd.perception.handles_types import Handles
-from zenpickd.perception.wavelets import forward_batch
+from zenpickd.perception.wavelets import forward_batch, forward_magnitudes
 
 __all__ = [
     "FEATURE_SCHEMA_VERSION",
@@ -161,110 +161,191 @@ def feature_length(cfg: FeatureConfig = FeatureConfig()) -> int:
 # ----------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, nogil=True)
-def _sample_strips(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
-                   row_lo, row_hi, out_h, out_u, out_hc, out_uc):  # pragma: no cover - compiled
-    """Bilinear heights and nearest-cell unknown flags on rotated strips.
+@numba.njit(cache=True, nogil=True, inline="always")
+def _strip_row(x0, y0, cell, cx, cy, ca, sa, rc, kc, pixel, r):
+    """Fractional heightmap (row, col) of strip pixel (r, 0), and their change
+    per column: pixel (r, k) lies at (fi0 + k di, fj0 + k dj)."""
+    step = pixel / cell
+    dj = -sa * step                # cell-index change per slice column
+    di = ca * step
+    along = (r - rc) * pixel
+    fj0 = (cx + along * ca - x0) / cell - 0.5 - kc * dj
+    fi0 = (cy + along * sa - y0) / cell - 0.5 - kc * di
+    return fi0, fj0, di, dj
 
-    hm (ny, nx) float64, unknown (ny, nx) uint8; strip s centred at
-    (cx[s], cy[s]), rows along (ca[s], sa[s]), columns along (-sa[s], ca[s]).
-    Writes out_h (S, n_rows, n_cols) float64 and out_u (same) uint8, and
-    their means over column blocks of d (the last column repeated to fill),
-    out_hc / out_uc (S, n_rows, ceil(n_cols / d)) float64. Only rows
-    row_lo[s] <= r < row_hi[s] of strip s are written (those its
-    candidates' slices use).
-    """
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear(hm, fi, fj):
+    """Bilinear height at fractional (row, col), edge cells repeated outside."""
     ny, nx = hm.shape
+    fi = min(max(fi, 0.0), ny - 1.0)
+    fj = min(max(fj, 0.0), nx - 1.0)
+    i0 = int(fi)
+    j0 = int(fj)
+    i1 = min(i0 + 1, ny - 1)
+    j1 = min(j0 + 1, nx - 1)
+    ti = fi - i0
+    tj = fj - j0
+    top = hm[i0, j0] + tj * (hm[i0, j1] - hm[i0, j0])
+    bot = hm[i1, j0] + tj * (hm[i1, j1] - hm[i1, j0])
+    return top + ti * (bot - top)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _nearest_flag(unknown, fi, fj):
+    """Unknown flag of the nearest cell; 1 outside the grid."""
+    ny, nx = unknown.shape
+    ni = int(fi + 0.5) if fi > -0.5 else -1
+    nj = int(fj + 0.5) if fj > -0.5 else -1
+    if ni < ny and nj < nx and ni >= 0 and nj >= 0:
+        return unknown[ni, nj]
+    return 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_raw(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel,
+                row_lo, row_hi, out_h, out_u):  # pragma: no cover - compiled
+    """Raw strips: bilinear heights out_h (S, n_rows, n_cols) float64 and
+    nearest-cell unknown flags out_u (same) uint8 of strip s centred at
+    (cx[s], cy[s]), rows along (ca[s], sa[s]), columns along (-sa[s], ca[s]).
+    Only rows row_lo[s] <= r < row_hi[s] of strip s are written."""
+    rc = 0.5 * (n_rows - 1)
+    kc = 0.5 * (n_cols - 1)
+    for s in range(cx.shape[0]):
+        for r in range(row_lo[s], row_hi[s]):
+            fi0, fj0, di, dj = _strip_row(x0, y0, cell, cx[s], cy[s], ca[s], sa[s], rc, kc,
+                                          pixel, r)
+            for k in range(n_cols):
+                fi = fi0 + k * di
+                fj = fj0 + k * dj
+                out_u[s, r, k] = _nearest_flag(unknown, fi, fj)
+                out_h[s, r, k] = _bilinear(hm, fi, fj)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_blocks(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
+                   row_lo, row_hi, want_unknown, out_hc, out_uc):  # pragma: no cover
+    """Strips averaged over column blocks of d (the last column repeated to
+    fill): out_hc (S, n_rows, ceil(n_cols / d)) float64 heights and, if
+    want_unknown, out_uc the unknown fractions; the same samples as
+    ``_sample_raw``, summed in the same order, without storing them."""
     rc = 0.5 * (n_rows - 1)
     kc = 0.5 * (n_cols - 1)
     nb = out_hc.shape[2]
     inv_d = 1.0 / d
-    step = pixel / cell
+    row_h = np.empty(n_cols)
+    row_u = np.empty(n_cols)
     for s in range(cx.shape[0]):
-        dj = -sa[s] * step            # cell-index change per slice column
-        di = ca[s] * step
         for r in range(row_lo[s], row_hi[s]):
-            along = (r - rc) * pixel
-            fj0 = (cx[s] + along * ca[s] - x0) / cell - 0.5 - kc * dj
-            fi0 = (cy[s] + along * sa[s] - y0) / cell - 0.5 - kc * di
+            fi0, fj0, di, dj = _strip_row(x0, y0, cell, cx[s], cy[s], ca[s], sa[s], rc, kc,
+                                          pixel, r)
             for k in range(n_cols):
-                fj = fj0 + k * dj
                 fi = fi0 + k * di
-                # nearest cell for the unknown flag; outside the grid is unknown
-                ni = int(fi + 0.5) if fi > -0.5 else -1
-                nj = int(fj + 0.5) if fj > -0.5 else -1
-                if ni < ny and nj < nx and ni >= 0 and nj >= 0:
-                    out_u[s, r, k] = unknown[ni, nj]
-                else:
-                    out_u[s, r, k] = 1
-                # bilinear, edge cells repeated outside
-                fi = min(max(fi, 0.0), ny - 1.0)
-                fj = min(max(fj, 0.0), nx - 1.0)
-                i0 = int(fi)
-                j0 = int(fj)
-                i1 = min(i0 + 1, ny - 1)
-                j1 = min(j0 + 1, nx - 1)
-                ti = fi - i0
-                tj = fj - j0
-                top = hm[i0, j0] + tj * (hm[i0, j1] - hm[i0, j0])
-                bot = hm[i1, j0] + tj * (hm[i1, j1] - hm[i1, j0])
-                out_h[s, r, k] = top + ti * (bot - top)
+                fj = fj0 + k * dj
+                row_h[k] = _bilinear(hm, fi, fj)
+                if want_unknown:
+                    row_u[k] = _nearest_flag(unknown, fi, fj)
             for b in range(nb):
                 acc_h = 0.0
                 acc_u = 0.0
                 for t in range(d):
                     k = min(b * d + t, n_cols - 1)
-                    acc_h += out_h[s, r, k]
-                    acc_u += out_u[s, r, k]
+                    acc_h += row_h[k]
+                    if want_unknown:
+                        acc_u += row_u[k]
                 out_hc[s, r, b] = acc_h * inv_d
-                out_uc[s, r, b] = acc_u * inv_d
+                if want_unknown:
+                    out_uc[s, r, b] = acc_u * inv_d
 
 
 @numba.njit(cache=True, nogil=True)
 def _cut_blocks(hc, strip, row0, z, d, n_out, out):  # pragma: no cover - compiled
-    """Row-block means of each candidate's slice windows, minus z.
-
-    hc (S, L, w); strip (N,); row0 (N, 3) strip row of each slice's row 0;
-    z (N,); out (N, 3, n_out, w): mean over hc[strip, row0 + i d + t], t < d.
-    """
+    """Row-block means of slice windows, minus z: out[m, i, j] = mean over
+    hc[strip[m], row0[m] + i d + t, j], t < d, minus z[m]. hc (S, L, w);
+    strip, row0, z (M,); out (M, n_out, w)."""
     inv_d = 1.0 / d
     w = hc.shape[2]
-    for n in range(strip.shape[0]):
-        s = strip[n]
-        for k in range(row0.shape[1]):
-            for i in range(n_out):
-                r = row0[n, k] + i * d
-                for j in range(w):
-                    acc = 0.0
-                    for t in range(d):
-                        acc += hc[s, r + t, j]
-                    out[n, k, i, j] = acc * inv_d - z[n]
+    for m in range(strip.shape[0]):
+        s = strip[m]
+        for i in range(n_out):
+            r = row0[m] + i * d
+            for j in range(w):
+                acc = 0.0
+                for t in range(d):
+                    acc += hc[s, r + t, j]
+                out[m, i, j] = acc * inv_d - z[m]
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnitudes_into(h, out, col0, stride):  # pragma: no cover - compiled
-    """out[n, col0 + k * stride + m] = |h[n, k, m]|, h (N, 3, M) as (N, 3, 2M) floats."""
-    for n in range(h.shape[0]):
-        for k in range(h.shape[1]):
-            base = col0 + k * stride
-            for m in range(h.shape[2] // 2):
-                re = h[n, k, 2 * m]
-                im = h[n, k, 2 * m + 1]
-                out[n, base + m] = np.sqrt(re * re + im * im)
+def _scatter_rows(src, idx, out, width):  # pragma: no cover - compiled
+    """out[n, k * width + f] = src[idx[n, k], f]: each candidate's slices from
+    the transformed distinct images."""
+    for n in range(idx.shape[0]):
+        for k in range(idx.shape[1]):
+            u = idx[n, k]
+            base = k * width
+            for f in range(width):
+                out[n, base + f] = src[u, f]
 
 
 @dataclass
 class _Strips:
-    """Sampled strips and, per candidate, its strip and finger offset."""
+    """Where the candidates' strips lie; their samples come on demand.
 
-    heights: np.ndarray    # (S, L, K) float64, raw heights (m)
-    unknown: np.ndarray    # (S, L, K) uint8
-    heights_c: np.ndarray  # (S, L, w) float64, heights averaged over column blocks
-    unknown_c: np.ndarray  # (S, L, w) float64, unknown fraction over column blocks
-    strip: np.ndarray      # (N,) int: strip of each candidate
-    offset: np.ndarray     # (N,) int: finger offset o (px)
-    margin: int            # o_max: strip row of slice row 0 at o = 0 is margin
-    z: np.ndarray          # (N,) handle heights (m)
+    hm (ny, nx) float64 and unknown (ny, nx) uint8: the inputs; base (S, 3):
+    (x, y, angle) of each distinct strip; strip (N,): each candidate's strip;
+    offset (N,): its finger offset o (px); margin: o_max (the strip row of
+    slice row 0 at o = 0); z (N,): handle heights (m).
+    """
+
+    hm: np.ndarray
+    unknown: np.ndarray
+    grid: Grid
+    base: np.ndarray
+    strip: np.ndarray
+    offset: np.ndarray
+    margin: int
+    z: np.ndarray
+
+    def rows(self, cfg: FeatureConfig, strips: np.ndarray, i=None) -> tuple[np.ndarray, ...]:
+        """(row_lo, row_hi) per strip: the rows the windows of its candidates
+        (all, or those in ``i``) reach."""
+        o_max = np.zeros(len(self.base), np.int64)
+        sel = np.arange(len(self.strip)) if i is None else np.asarray(i)
+        np.maximum.at(o_max, self.strip[sel], self.offset[sel])
+        o_max = o_max[strips]
+        return self.margin - o_max, self.margin + o_max + cfg.slice_rows
+
+    def sample(self, cfg: FeatureConfig, strips: np.ndarray, i=None):
+        """Raw (heights (s, L, K) float64, flags (s, L, K) uint8) of strips."""
+        g, b = self.grid, self.base[strips]
+        n_rows = cfg.slice_rows + 2 * self.margin
+        heights = np.zeros((len(b), n_rows, cfg.slice_cols))
+        flags = np.ones((len(b), n_rows, cfg.slice_cols), np.uint8)
+        lo, hi = self.rows(cfg, strips, i)
+        _sample_raw(self.hm, self.unknown, g.x0, g.y0, g.cell, np.ascontiguousarray(b[:, 0]),
+                    np.ascontiguousarray(b[:, 1]), np.cos(b[:, 2]), np.sin(b[:, 2]), n_rows,
+                    cfg.slice_cols, cfg.pixel, lo, hi, heights, flags)
+        return heights, flags
+
+    def blocks(self, cfg: FeatureConfig, want_unknown: bool):
+        """Column-block means (heights (S, L, w), unknown fractions or None)."""
+        g, b = self.grid, self.base
+        n_rows = cfg.slice_rows + 2 * self.margin
+        w = cfg.small_shape[1]
+        hc = np.empty((len(b), n_rows, w))
+        uc = np.empty((len(b), n_rows, w) if want_unknown else (1, 1, 1))
+        lo, hi = self.rows(cfg, np.arange(len(b)))
+        _sample_blocks(self.hm, self.unknown, g.x0, g.y0, g.cell,
+                       np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]),
+                       np.cos(b[:, 2]), np.sin(b[:, 2]), n_rows, cfg.slice_cols, cfg.pixel,
+                       cfg.downsample, lo, hi, want_unknown, hc, uc)
+        return hc, (uc if want_unknown else None)
+
+    def window_rows(self, i) -> np.ndarray:
+        """Strip row of slice row 0 for candidates i, (len(i), 3): left, centre, right."""
+        o = self.offset[i]
+        return self.margin + np.stack([-o, 0 * o, o], axis=-1)
 
 
 def _check_inputs(hm, unknown, grid: Grid, handles: Handles) -> tuple[np.ndarray, np.ndarray]:
@@ -289,8 +370,7 @@ def _strips(hm, unknown, grid: Grid, handles: Handles, cfg: FeatureConfig) -> _S
     hm, unk = _check_inputs(hm, unknown, grid, handles)
     n = len(handles)
     gap = handles.opening + handles.extra + cfg.finger_thickness
-    offset = np.rint(0.5 * gap / cfg.pixel).astype(np.int64)
-    offset = np.maximum(offset, 0)
+    offset = np.maximum(np.rint(0.5 * gap / cfg.pixel).astype(np.int64), 0)
     margin = int(offset.max()) if n else 0
     if n:
         base, strip = np.unique(
@@ -299,33 +379,11 @@ def _strips(hm, unknown, grid: Grid, handles: Handles, cfg: FeatureConfig) -> _S
         strip = strip.reshape(-1)
     else:
         base, strip = np.zeros((0, 3)), np.zeros(0, np.int64)
-    n_rows = cfg.slice_rows + 2 * margin
-    heights = np.empty((len(base), n_rows, cfg.slice_cols))
-    flags = np.empty((len(base), n_rows, cfg.slice_cols), np.uint8)
-    w = cfg.small_shape[1]
-    heights_c = np.empty((len(base), n_rows, w))
-    flags_c = np.empty((len(base), n_rows, w))
-    # per strip only the rows its candidates' windows reach
-    o_max = np.zeros(len(base), np.int64)
-    np.maximum.at(o_max, strip, offset)
-    row_lo = margin - o_max
-    row_hi = margin + o_max + cfg.slice_rows
-    _sample_strips(hm, unk, grid.x0, grid.y0, grid.cell,
-                   np.ascontiguousarray(base[:, 0]), np.ascontiguousarray(base[:, 1]),
-                   np.cos(base[:, 2]), np.sin(base[:, 2]),
-                   n_rows, cfg.slice_cols, cfg.pixel, cfg.downsample, row_lo, row_hi,
-                   heights, flags, heights_c, flags_c)
-    return _Strips(heights, flags, heights_c, flags_c, strip, offset, margin, handles.z.copy())
-
-
-def _window_rows(st: _Strips, cfg: FeatureConfig, i) -> np.ndarray:
-    """Strip row of slice row 0 for candidates i, (len(i), 3): left, centre, right."""
-    o = st.offset[i]
-    return st.margin + np.stack([-o, 0 * o, o], axis=-1)
+    return _Strips(hm, unk, grid, base, strip, offset, margin, handles.z.copy())
 
 
 class CandidateSlices:
-    """Raw slices of the candidates, cut from the strips on demand.
+    """Raw slices of the candidates, sampled on demand.
 
     ``slices[i]`` is candidate i's (3, slice_rows, slice_cols) float32 heights
     minus its handle height (what ``extract_slices`` gives for it);
@@ -338,28 +396,31 @@ class CandidateSlices:
     def __len__(self) -> int:
         return int(self._st.strip.shape[0])
 
-    def _cut(self, arr: np.ndarray, i: int) -> np.ndarray:
-        st, R = self._st, self._cfg.slice_rows
-        r0 = _window_rows(st, self._cfg, np.array([i]))[0]
-        return np.stack([arr[st.strip[i], r:r + R] for r in r0])
-
-    def __getitem__(self, i: int) -> np.ndarray:
+    def _one(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         i = int(i)
         if not -len(self) <= i < len(self):
             raise IndexError(f"candidate {i} out of range for {len(self)} candidates")
         i %= len(self)
-        return (self._cut(self._st.heights, i) - self._st.z[i]).astype(np.float32)
+        st, R = self._st, self._cfg.slice_rows
+        h, u = st.sample(self._cfg, st.strip[[i]], [i])
+        r0 = st.window_rows(np.array([i]))[0]
+        return (np.stack([h[0, r:r + R] for r in r0]) - st.z[i]).astype(np.float32), \
+            np.stack([u[0, r:r + R] for r in r0])
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._one(i)[0]
 
     def unknown(self, i: int) -> np.ndarray:
-        return self._cut(self._st.unknown, int(i) % len(self))
+        return self._one(i)[1]
 
     def all(self) -> tuple[np.ndarray, np.ndarray]:
         """Every candidate's (heights, unknown), (N, 3, R, K) float32 / uint8."""
         st, R = self._st, self._cfg.slice_rows
-        rows = _window_rows(st, self._cfg, np.arange(len(self)))[..., None] + np.arange(R)
+        heights, flags = st.sample(self._cfg, np.arange(len(st.base)))
+        rows = st.window_rows(np.arange(len(self)))[..., None] + np.arange(R)
         idx = (st.strip[:, None, None], rows)
-        h = (st.heights[idx] - st.z[:, None, None, None]).astype(np.float32)
-        return h, st.unknown[idx]
+        h = (heights[idx] - st.z[:, None, None, None]).astype(np.float32)
+        return h, flags[idx]
 
 
 def extract_slices(hm, unknown, grid: Grid, handles: Handles,
@@ -396,23 +457,22 @@ def _block_rows(a: np.ndarray, d: int) -> np.ndarray:
     return a.reshape(*a.shape[:-2], r // d, d, k).mean(axis=-2)
 
 
-def _assemble(small: np.ndarray, small_unknown: np.ndarray | None, handles: Handles,
-              cfg: FeatureConfig) -> np.ndarray:
-    """(N, 3, h, w) block-averaged slices (minus z) -> (N, F) float32."""
-    n = small.shape[0]
+def _assemble(images: np.ndarray, which: np.ndarray, small_unknown: np.ndarray | None,
+              handles: Handles, cfg: FeatureConfig) -> np.ndarray:
+    """Feature rows (N, F) float32 from distinct block-averaged slices.
+
+    images (U, h, w): the distinct slices (minus z); which (N, 3): the image
+    of each candidate's left, centre and right slice; small_unknown (N, 3,
+    h, w) or None.
+    """
+    n = which.shape[0]
     out = np.empty((n, feature_length(cfg)), np.float32)
     if n == 0:
         return out
-    lo, hi = forward_batch(small.reshape(n * N_SLICES, *small.shape[2:]),
-                           cfg.nlevels, cfg.biort, cfg.qshift)
     per_slice, _ = _layout(cfg)
-    img = out[:, : N_SLICES * per_slice].reshape(n, N_SLICES, per_slice)
-    at = 0
-    for h in hi:
-        m = h[0].size
-        _magnitudes_into(h.view(np.float64).reshape(n, N_SLICES, 2 * m), out, at, per_slice)
-        at += m
-    img[:, :, at:] = lo.reshape(n, N_SLICES, -1)
+    mags = forward_magnitudes(images, cfg.nlevels, cfg.biort, cfg.qshift,
+                              out=np.empty((images.shape[0], per_slice), np.float32))
+    _scatter_rows(mags, np.ascontiguousarray(which, np.int64), out, per_slice)
     at = N_SLICES * per_slice
     if cfg.use_unknown:
         u = small_unknown.reshape(n, -1)
@@ -449,7 +509,10 @@ def featurize(slices, handles: Handles, cfg: FeatureConfig = FeatureConfig(),
         if u.shape != s.shape:
             raise ValueError(f"unknown_slices must have shape {s.shape}, got {u.shape}")
         small_u = _block_rows(_block_cols(u, d), d)
-    return _assemble(small, small_u, handles, cfg)
+    n = s.shape[0]
+    which = np.arange(n * N_SLICES).reshape(n, N_SLICES)
+    return _assemble(small.reshape(n * N_SLICES, *small.shape[2:]), which, small_u, handles,
+                     cfg)
 
 
 def compute_features(hm, unknown, grid: Grid, handles: Handles,
@@ -458,21 +521,30 @@ def compute_features(hm, unknown, grid: Grid, handles: Handles,
     """Features straight from the heightmap (the fast path the planner uses).
 
     Same as ``featurize(*extract_slices(...))`` up to float32 rounding of the
-    raw slices, but block-averages each strip's columns once for all the
-    candidates cut from it. Returns (features (N, F) float32, the candidates'
-    raw slices, cut on demand).
+    raw slices, but samples each strip once for all the candidates cut from
+    it, averaged over column blocks as it goes (raw slices are sampled only
+    when asked for, ``CandidateSlices``), and transforms each distinct slice
+    once: the centre slice of a handle is the same for all its extra
+    openings. Returns (features (N, F) float32, the candidates' raw slices).
     """
     st = _strips(hm, unknown, grid, handles, cfg)
     n, d = len(handles), cfg.downsample
     cs = CandidateSlices(st, cfg)
     if n == 0:
         return np.empty((0, feature_length(cfg)), np.float32), cs
-    row0 = np.ascontiguousarray(_window_rows(st, cfg, np.arange(n)))
+    hc, uc = st.blocks(cfg, cfg.use_unknown)
+    row0 = st.window_rows(np.arange(n))                       # (n, 3)
     h, w = cfg.small_shape
-    small = np.empty((n, N_SLICES, h, w))
-    _cut_blocks(st.heights_c, st.strip, row0, st.z, d, h, small)
+    # distinct (strip, first row, z): one image each
+    key = np.stack([np.repeat(st.strip, N_SLICES), row0.reshape(-1),
+                    np.repeat(st.z, N_SLICES).view(np.int64)], axis=1)
+    uniq, which = np.unique(key, axis=0, return_inverse=True)
+    images = np.empty((len(uniq), h, w))
+    _cut_blocks(hc, np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
+                np.ascontiguousarray(uniq[:, 2]).view(np.float64), d, h, images)
     small_u = None
     if cfg.use_unknown:
-        small_u = np.empty((n, N_SLICES, h, w))
-        _cut_blocks(st.unknown_c, st.strip, row0, np.zeros(n), d, h, small_u)
-    return _assemble(small, small_u, handles, cfg), cs
+        small_u = np.empty((n * N_SLICES, h, w))
+        _cut_blocks(uc, np.repeat(st.strip, N_SLICES), np.ascontiguousarray(row0.reshape(-1)),
+                    np.zeros(n * N_SLICES), d, h, small_u)
+    return _assemble(images, which.reshape(n, N_SLICES), small_u, handles, cfg), cs

@@ -10,6 +10,7 @@ left-to-right pass with a stack (see ``closed_handles_on_line_reference``).
 from __future__ import annotations
 
 import math
+import threading
 from functools import lru_cache
 
 import numba
@@ -51,62 +52,81 @@ def closed_handles_on_line_reference(h) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _line_pairs(h, stack, cover, out0, out1, outm, n):
-    """Append the closed handles of h to out0/out1 from index n; returns new n.
+def _run_pairs(h, lo, hi, rv, rs, stack, hst, cover, out0, out1, outm, max_span,
+               min_rise):  # pragma: no cover - compiled
+    """Closed handles of h[lo:hi] into out0/out1 (cell indices of h); returns
+    their number. Only pairs with s1 - s0 <= max_span whose interior rises at
+    least min_rise above the higher contact are written; outm gets each
+    pair's interior maximum max(h[s0+1 .. s1-1]). A cell >= OFF_MAP is a
+    barrier no pair spans or touches.
 
-    outm gets each pair's interior maximum max(h[s0+1 .. s1-1]). ``cover[p]``
-    is the max of h over the cells after the stack entry below p up to entry
-    p itself (all of them popped, so every cell is covered once): the pops at
-    s1 merge the covers of the popped entries, which is exactly the interior
-    of the pair (below, s1). O(1) extra per pop.
+    The line is first cut into runs of equal heights (rv: height, rs: first
+    cell): a left contact is always the last cell of its run and a right
+    contact the first of its run (a neighbour of equal height breaks the
+    strict inequalities), and the interior of a pair is whole runs, so the
+    stack pass (``closed_handles_on_line_reference``) runs over runs, not
+    cells. ``cover[p]`` is the max over the runs after the stack entry below
+    p up to entry p itself (all of them popped, so every run is covered
+    once): the pops at a right contact merge the covers of the popped
+    entries, which is exactly the pair's interior. O(1) extra per pop;
+    ``hst`` holds the heights of the stack entries.
     """
+    m = 0
+    if hi > lo:
+        rv[0] = h[lo]
+        rs[0] = lo
+        m = 1
+        for s in range(lo + 1, hi):       # branch-free: written, kept if new
+            v = h[s]
+            rv[m] = v
+            rs[m] = s
+            m += v != h[s - 1]
+    rs[m] = hi
+    n = 0
     top = 0
-    for s1 in range(h.size):
-        hs = h[s1]
-        acc = -np.inf
-        while top > 0 and h[stack[top - 1]] > hs:
+    for k1 in range(m):
+        hs = rv[k1]
+        if hs >= OFF_MAP:
+            top = 0
+            continue
+        acc = hs          # below every popped cover, and of h's type
+        s1 = rs[k1]
+        while top > 0 and hst[top - 1] > hs:
             top -= 1
-            c = cover[top]
-            if c > acc:
-                acc = c
-            if top > 0:
-                out0[n] = stack[top - 1]
+            acc = max(acc, cover[top])
+            if top > 0:                   # branch-free: written, kept if it passes
+                s0 = rs[stack[top - 1] + 1] - 1
+                out0[n] = s0
                 out1[n] = s1
                 outm[n] = acc
-                n += 1
-        if top > 0 and h[stack[top - 1]] == hs:
+                n += (s1 - s0 <= max_span) & (acc - max(hst[top - 1], hs) >= min_rise)
+        if top > 0 and hst[top - 1] == hs:
             top -= 1
-            c = cover[top]
-            if c > acc:
-                acc = c
-        stack[top] = s1
-        cover[top] = acc if acc > hs else hs
+            acc = max(acc, cover[top])
+        stack[top] = k1
+        hst[top] = hs
+        cover[top] = max(acc, hs)
         top += 1
     return n
 
 
 @numba.njit(cache=True, nogil=True)
-def _closed_handles_nb(h, min_rise):
+def _closed_handles_nb(h, min_rise):  # pragma: no cover - compiled
     n = h.size
-    stack = np.empty(max(n, 1), np.int64)
-    cover = np.empty(max(n, 1), h.dtype)
-    out0 = np.empty(max(n, 1), np.int64)
-    out1 = np.empty(max(n, 1), np.int64)
-    outm = np.empty(max(n, 1), h.dtype)
-    k = _line_pairs(h, stack, cover, out0, out1, outm, 0)
-    keep = np.empty(k, np.bool_)
-    m = 0
-    for q in range(k):
-        keep[q] = outm[q] - max(h[out0[q]], h[out1[q]]) >= min_rise
-        m += keep[q]
+    rv = np.empty(n + 1, h.dtype)
+    rs = np.empty(n + 1, np.int64)
+    stack = np.empty(n + 1, np.int64)
+    hst = np.empty(n + 1, h.dtype)
+    cover = np.empty(n + 1, h.dtype)
+    out0 = np.empty(n + 1, np.int64)
+    out1 = np.empty(n + 1, np.int64)
+    outm = np.empty(n + 1, h.dtype)
+    k = _run_pairs(h, 0, n, rv, rs, stack, hst, cover, out0, out1, outm, n, min_rise)
     order = np.argsort(out0[:k] * (n + 1) + out1[:k])
-    res = np.empty((m, 2), np.int64)
-    i = 0
+    res = np.empty((k, 2), np.int64)
     for q in range(k):
-        if keep[order[q]]:
-            res[i, 0] = out0[order[q]]
-            res[i, 1] = out1[order[q]]
-            i += 1
+        res[q, 0] = out0[order[q]]
+        res[q, 1] = out1[order[q]]
     return res
 
 
@@ -123,109 +143,141 @@ def closed_handles_on_line(h, *, min_rise: float = 0.0) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _max_across(src, dst, work, R, S, W):
-    """dst[r, s] = max(src[r - W//2 .. r + W//2, s]) (row-major R x S), OFF_MAP
-    where the window leaves the image. Windows double (1, 2, 4, ...) so a
-    width-W max costs ~log2(W) + 1 comparisons per cell; ``work`` is scratch."""
-    k = W // 2
-    n = R * S
-    for q in range(n):
-        work[q] = src[q]
-    width = 1
-    while 2 * width <= W:
-        for r in range(R - width):
-            for s in range(S):
-                a = work[r * S + s]
-                b = work[(r + width) * S + s]
-                work[r * S + s] = a if a > b else b
-        width *= 2
-    # work[r] = max(src[r .. r + width - 1]); two such windows cover W
-    for r in range(R):
-        if r - k < 0 or r + k > R - 1:
-            for s in range(S):
-                dst[r * S + s] = OFF_MAP
-            continue
-        r1 = r - k
-        r2 = r + k - width + 1
-        for s in range(S):
-            a = work[r1 * S + s]
-            b = work[r2 * S + s]
-            dst[r * S + s] = a if a > b else b
+def _search(hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, n_rows, n_cols,
+            cos_a, sin_a, centre_x, centre_y, x0, y0, cell, ny, nx, T, Wc, max_span,
+            min_weight, min_rise, use_unknown, o_ang, o_row, o_s0, o_s1, o_x, o_y, o_z,
+            o_open, o_w, o_top):  # pragma: no cover - compiled
+    """Closed handles of every angle, written compactly to o_*; returns their number.
 
-
-@numba.njit(cache=True, nogil=True)
-def _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight,
-                min_rise, o_row, o_s0, o_s1, o_h0, o_h1, o_w):
-    """Closed handles over every row of rotated heightmap a, written from
-    offsets[a] on (at most one pair per cell); returns their number."""
-    R = n_rows[a]
-    S = n_cols[a]
-    base = offsets[a]
-    img = np.empty(R * S, np.float32)
-    tmp = np.empty(R * S, np.float32)
-    tmp2 = np.empty(R * S, np.float32)
-    line = np.empty(S, np.float32)
-    stack = np.empty(S, np.int64)
-    cover = np.empty(S, np.float32)
-    p0 = np.empty(S, np.int64)
-    p1 = np.empty(S, np.int64)
-    pm = np.empty(S, np.float32)
-    offc = np.empty(S + 1, np.int64)
+    Per angle a the heightmap is gathered (nearest cell, table ``tab``) onto
+    its rotated grid of n_rows[a] x n_cols[a] cells, only where a rotated
+    row lies on the map (cells [lo, hi) of the row). A line cell s of row r
+    is *valid* when the whole finger footprint (Wc rows across, T cells
+    along) lies on the map: s in [vlo, vhi) of the row, precomputed; any
+    other cell is off the map for the finger (no handle may touch it), so
+    nothing outside the valid cells is filtered or searched. Within them a
+    height >= OFF_MAP (a NaN cell) splits the line. The max over the finger
+    width is van Herk / Gil-Werman's (prefix and suffix maxima in blocks of
+    Wc rows: three comparisons per cell whatever the width); the max along
+    the line doubles its window. A row whose valid heights stay within
+    min_rise has no handle and is not searched. Per handle: its angle
+    index, row, contacts (s0, s1), centre (x, y) in gantry m, z, opening
+    (m), weight and the interior's highest max-filtered height (m).
+    """
     kt = T // 2
-    for k in range(R * S):
-        img[k] = hm_flat[idx[base + k]]
-    # max over the finger width (across the line: along rows)
-    _max_across(img, tmp, tmp2, R, S, Wc)
-    n = base
-    for r in range(R):
-        # max over the finger thickness (along the line)
-        for s in range(S):
-            if s - kt < 0 or s + kt > S - 1:
-                line[s] = OFF_MAP
-                continue
-            m = tmp[r * S + s - kt]
-            for ss in range(s - kt + 1, s + kt + 1):
-                v = tmp[r * S + ss]
-                if v > m:
-                    m = v
-            line[s] = m
-        offc[0] = 0
-        for s in range(S):
-            offc[s + 1] = offc[s] + (1 if line[s] >= OFF_MAP else 0)
-        k = _line_pairs(line, stack, cover, p0, p1, pm, 0)
-        for q in range(k):
-            s0 = p0[q]
-            s1 = p1[q]
-            if s1 - s0 > max_span:
-                continue
-            hc = max(line[s0], line[s1])
-            if pm[q] - hc < min_rise:
-                continue
-            if offc[s1] - offc[s0 + 1] > 0 or line[s0] >= OFF_MAP or line[s1] >= OFF_MAP:
-                continue
-            wgt = (line[s0 + 1] - line[s0]) + (line[s1 - 1] - line[s1])
-            if wgt < min_weight:
-                continue
-            o_row[n] = r
-            o_s0[n] = s0
-            o_s1[n] = s1
-            o_h0[n] = line[s0]
-            o_h1[n] = line[s1]
-            o_w[n] = wgt
-            n += 1
-    return n - base
-
-
-@numba.njit(cache=True, nogil=True)
-def _find_all(hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span, min_weight, min_rise,
-              o_row, o_s0, o_s1, o_h0, o_h1, o_w, counts):
-    """Every closed handle of every rotated heightmap: angle a's handles are
-    o_*[offsets[a] : offsets[a] + counts[a]]. Serial on purpose: numba's
-    parallel loops gained nothing on the shared 2-core machine (40 vs 44 ms)
-    and its default threading layer must not be entered from two threads."""
+    kw = Wc // 2
+    r_max = 0
+    s_max = 0
     for a in range(n_rows.size):
-        counts[a] = _find_angle(a, hm_flat, idx, offsets, n_rows, n_cols, T, Wc, max_span,
-                                min_weight, min_rise, o_row, o_s0, o_s1, o_h0, o_h1, o_w)
+        r_max = max(r_max, n_rows[a])
+        s_max = max(s_max, n_cols[a])
+    img = np.empty(r_max * s_max, np.float32)
+    pre = np.empty(r_max * s_max, np.float32)
+    suf = np.empty(r_max * s_max, np.float32)
+    work = np.empty(s_max, np.float32)
+    line = np.empty(s_max, np.float32)
+    rv = np.empty(s_max + 1, np.float32)
+    rs = np.empty(s_max + 1, np.int64)
+    stack = np.empty(s_max, np.int64)
+    hst = np.empty(s_max, np.float32)
+    cover = np.empty(s_max, np.float32)
+    p0 = np.empty(s_max, np.int64)
+    p1 = np.empty(s_max, np.int64)
+    pm = np.empty(s_max, np.float32)
+    n = 0
+    for a in range(n_rows.size):
+        R = n_rows[a]
+        S = n_cols[a]
+        base = row_off[a]
+        ca = cos_a[a]
+        sa = sin_a[a]
+        for r in range(R):
+            q = base + r
+            t0 = tab_off[q] - lo[q]
+            o = r * S
+            for s in range(lo[q], hi[q]):
+                img[o + s] = hm_flat[tab[t0 + s]]
+        # prefix / suffix maxima over blocks of Wc rows, on each row's map cells:
+        # a window of Wc rows spans at most two blocks, max(suf[r - kw], pre[r + kw])
+        for r in range(R):
+            q = base + r
+            o = r * S
+            if r % Wc == 0:
+                for s in range(lo[q], hi[q]):
+                    pre[o + s] = img[o + s]
+            else:
+                for s in range(lo[q], hi[q]):
+                    pre[o + s] = max(pre[o - S + s], img[o + s])
+        for r in range(R - 1, -1, -1):
+            q = base + r
+            o = r * S
+            if r % Wc == Wc - 1 or r == R - 1:
+                for s in range(lo[q], hi[q]):
+                    suf[o + s] = img[o + s]
+            else:
+                for s in range(lo[q], hi[q]):
+                    suf[o + s] = max(suf[o + S + s], img[o + s])
+        for r in range(kw, R - kw):
+            q = base + r
+            v0 = vlo[q]
+            v1 = vhi[q]
+            if v1 - v0 < 3:
+                continue
+            oq = (r - kw) * S
+            op = (r + kw) * S
+            for s in range(v0 - kt, v1 + kt):
+                work[s] = max(suf[oq + s], pre[op + s])
+            width = 1
+            while 2 * width <= T:
+                for s in range(v0 - kt, v1 + kt - width):
+                    work[s] = max(work[s], work[s + width])
+                width *= 2
+            # work[s] = max over [s, s + width); two such windows cover T cells
+            L = v1 - v0
+            b = kt - width + 1
+            lo_h = np.inf
+            hi_h = -np.inf
+            for i in range(L):
+                m = max(work[v0 + i - kt], work[v0 + i + b])
+                line[i] = m
+                lo_h = min(lo_h, m)
+                hi_h = max(hi_h, m)
+            if hi_h - lo_h < min_rise:
+                continue
+            dr = (r - 0.5 * (R - 1)) * cell
+            k = _run_pairs(line, 0, L, rv, rs, stack, hst, cover, p0, p1, pm, max_span,
+                           min_rise)
+            for e in range(k):
+                s0 = p0[e]
+                s1 = p1[e]
+                h0 = line[s0]
+                h1 = line[s1]
+                hc = max(h0, h1)
+                wgt = (line[s0 + 1] - h0) + (line[s1 - 1] - h1)
+                if wgt < min_weight:
+                    continue
+                g0 = s0 + v0
+                g1 = s1 + v0
+                ds = (0.5 * (g0 + g1) - 0.5 * (S - 1)) * cell
+                x = centre_x + ds * ca - dr * sa
+                y = centre_y + ds * sa + dr * ca
+                if use_unknown:
+                    ii = min(max(int(np.rint((y - y0) / cell - 0.5)), 0), ny - 1)
+                    jj = min(max(int(np.rint((x - x0) / cell - 0.5)), 0), nx - 1)
+                    if unknown[ii, jj]:
+                        continue
+                o_ang[n] = a
+                o_row[n] = r
+                o_s0[n] = g0
+                o_s1[n] = g1
+                o_x[n] = x
+                o_y[n] = y
+                o_z[n] = hc
+                o_open[n] = max(g1 - g0 - T, 0) * cell
+                o_w[n] = wgt
+                o_top[n] = pm[e]
+                n += 1
+    return n
 
 
 def merge_row_runs(ang, row, s0, s1, z, dz: float) -> np.ndarray:
@@ -248,13 +300,28 @@ def merge_row_runs(ang, row, s0, s1, z, dz: float) -> np.ndarray:
     return np.sort(order[(start + end - 1) // 2])
 
 
+def centred_on(mask, grid: Grid, x, y) -> np.ndarray:
+    """mask (ny, nx) bool at the nearest cell of each point (x, y) (N,) m,
+    clipped to the grid: (N,) bool."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != grid.shape:
+        raise ValueError(f"unknown must have shape {grid.shape}, got {mask.shape}")
+    i, j = grid.to_cell(x, y)
+    i = np.clip(np.rint(i).astype(np.int64), 0, grid.ny - 1)
+    j = np.clip(np.rint(j).astype(np.int64), 0, grid.nx - 1)
+    return mask[i, j]
+
+
 class HandleFinder:
     """Closed-handle search over ``n_angles`` closing directions in [0, pi).
 
     For angle a the heightmap is resampled (nearest cell) on a grid rotated so
     that the closing direction (cos a, sin a) runs along rows; the rotated
-    grid covers the working area, cells outside it are OFF_MAP (no finger can
-    go there, no handle may use them). The resampling tables are built once.
+    grid covers the working area, cells outside it are off the map (no finger
+    can go there, no handle may use them). Built once: per rotated row the
+    cells on the map (an interval, the map being a rectangle), their
+    heightmap indices, and the *valid* cells, where the whole finger
+    footprint is on the map; the search only touches those.
     """
 
     def __init__(self, grid: Grid, gripper: GripperModel, n_angles: int = 16) -> None:
@@ -264,9 +331,11 @@ class HandleFinder:
             raise ValueError(f"gripper model cell {gripper.cell} m != grid cell {grid.cell} m")
         self.grid, self.gripper, self.n_angles = grid, gripper, n_angles
         self.angles = np.arange(n_angles) * (math.pi / n_angles)
+        self._cos, self._sin = np.cos(self.angles), np.sin(self.angles)
         x_lo, x_hi, y_lo, y_hi = grid.extent
         self.centre = (0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi))
-        tables, rows, cols = [], [], []
+        kt, kw = gripper.thickness_cells // 2, gripper.width_cells // 2
+        rows, cols, tabs, los, his, vlos, vhis = [], [], [], [], [], [], []
         for a in self.angles:
             c, s = math.cos(a), math.sin(a)
             S = math.ceil(grid.nx * abs(c) + grid.ny * abs(s) - 1e-9)
@@ -276,14 +345,38 @@ class HandleFinder:
             i, j = grid.to_cell(x, y)
             i, j = np.rint(i).astype(np.int64), np.rint(j).astype(np.int64)
             inside = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
-            tables.append(np.where(inside, i * grid.nx + j, grid.ny * grid.nx).ravel())
+            n_in = inside.sum(axis=1)
+            lo = np.where(n_in > 0, np.argmax(inside, axis=1), S)
+            hi = np.where(n_in > 0, lo + n_in, 0)
+            if not np.array_equal(inside, (np.arange(S) >= lo[:, None])
+                                  & (np.arange(S) < hi[:, None])):
+                raise AssertionError("a rotated row crosses the map in more than one interval")
+            # valid line cells: the footprint (rows r -/+ kw, cells s -/+ kt) on the map
+            vlo = np.full(R, S, np.int64)
+            vhi = np.zeros(R, np.int64)
+            for r in range(kw, R - kw):
+                vlo[r] = lo[r - kw:r + kw + 1].max() + kt
+                vhi[r] = hi[r - kw:r + kw + 1].min() - kt
             rows.append(R)
             cols.append(S)
-        self._idx = np.concatenate(tables).astype(np.int64)
+            tabs.append((i * grid.nx + j)[inside])
+            los.append(lo)
+            his.append(hi)
+            vlos.append(vlo)
+            vhis.append(np.maximum(vhi, vlo))
         self._rows = np.asarray(rows, np.int64)
         self._cols = np.asarray(cols, np.int64)
-        self._offsets = np.concatenate([[0], np.cumsum(self._rows * self._cols)[:-1]])
-        self._cap = int(np.sum(self._rows * self._cols))
+        self._row_off = np.concatenate([[0], np.cumsum(self._rows)[:-1]]).astype(np.int64)
+        self._lo = np.concatenate(los).astype(np.int64)
+        self._hi = np.concatenate(his).astype(np.int64)
+        self._vlo = np.concatenate(vlos).astype(np.int64)
+        self._vhi = np.concatenate(vhis).astype(np.int64)
+        self._tab = np.concatenate(tabs).astype(np.int32)
+        self._tab_off = np.concatenate([[0], np.cumsum(self._hi - np.minimum(self._lo, self._hi))
+                                        [:-1]]).astype(np.int64)
+        #: at most one handle per valid cell
+        self._cap = int(np.sum(self._vhi - self._vlo))
+        self._local = threading.local()
 
     def rotated_to_gantry(self, angle: float, r, s, R: int, S: int):
         """Gantry (x, y) of rotated (row r, col s) in a rotated grid of R x S cells."""
@@ -293,63 +386,64 @@ class HandleFinder:
         dr = (np.asarray(r, dtype=np.float64) - 0.5 * (R - 1)) * cell
         return self.centre[0] + ds * c - dr * sn, self.centre[1] + ds * sn + dr * c
 
-    def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
-                 min_rise: float = 0.0, merge_rows: bool = False,
-                 merge_dz: float = 0.005) -> Handles:
-        """Closed handles of hm (ny, nx) m; see ``find_handles``."""
+    def _buffers(self) -> dict[str, np.ndarray]:
+        """This thread's output columns, room for one handle per valid cell.
+
+        Kept between calls: fresh arrays of that size cost more in page faults
+        than the search itself; only the pages written are ever resident.
+        """
+        bufs = getattr(self._local, "bufs", None)
+        if bufs is None:
+            cap = self._cap
+            bufs = {k: np.empty(cap, np.int32) for k in ("ang", "row", "s0", "s1")}
+            bufs.update({k: np.empty(cap, np.float64) for k in ("x", "y", "opening")})
+            bufs.update({k: np.empty(cap, np.float32) for k in ("z", "weight", "top")})
+            self._local.bufs = bufs
+        return bufs
+
+    def search(self, hm, unknown=None, *, min_weight: float = 0.0,
+               min_rise: float = 0.0) -> dict[str, np.ndarray]:
+        """Every closed handle of hm (ny, nx) m as columns (N,): ``ang`` (angle
+        index), ``row``, ``s0``, ``s1`` (rotated-grid cells), ``x``, ``y``,
+        ``z``, ``opening``, ``weight`` and ``top`` (the interior's highest
+        max-filtered height, m); see ``find_handles``."""
         g = self.grid
         hm = np.asarray(hm)
         if hm.shape != g.shape:
             raise ValueError(f"heightmap must have shape {g.shape}, got {hm.shape}")
-        flat = np.empty(g.ny * g.nx + 1, np.float32)
-        flat[:-1] = np.nan_to_num(hm.astype(np.float32, copy=False).ravel(), nan=OFF_MAP)
-        flat[-1] = OFF_MAP
-        cap = self._cap
-        o_row = np.empty(cap, np.int64)
-        o_s0 = np.empty(cap, np.int64)
-        o_s1 = np.empty(cap, np.int64)
-        o_h0 = np.empty(cap, np.float32)
-        o_h1 = np.empty(cap, np.float32)
-        o_w = np.empty(cap, np.float32)
-        counts = np.zeros(self.n_angles, np.int64)
+        flat = np.nan_to_num(hm.astype(np.float32, copy=False).ravel(), nan=OFF_MAP)
+        if unknown is None:
+            unk = np.zeros((1, 1), np.bool_)
+        else:
+            unk = np.asarray(unknown, dtype=bool)
+            if unk.shape != g.shape:
+                raise ValueError(f"unknown must have shape {g.shape}, got {unk.shape}")
+        cols = self._buffers()
         gm = self.gripper
-        _find_all(flat, self._idx, self._offsets, self._rows, self._cols,
-                  gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
-                  np.float32(min_rise), o_row, o_s0, o_s1, o_h0, o_h1, o_w, counts)
-        keep = np.concatenate([np.arange(o, o + c) for o, c in zip(self._offsets, counts)])
-        n = keep.size
-        o_ang = np.repeat(np.arange(self.n_angles), counts)
-        o_row, o_s0, o_s1 = o_row[keep], o_s0[keep], o_s1[keep]
-        o_h0, o_h1, o_w = o_h0[keep], o_h1[keep], o_w[keep]
-        if merge_rows and n:
-            keep = merge_row_runs(o_ang, o_row, o_s0, o_s1, np.maximum(o_h0, o_h1), merge_dz)
-            n = keep.size
-            o_ang, o_row, o_s0, o_s1 = o_ang[keep], o_row[keep], o_s0[keep], o_s1[keep]
-            o_h0, o_h1, o_w = o_h0[keep], o_h1[keep], o_w[keep]
-        ang = o_ang
-        R, S = self._rows[ang], self._cols[ang]
-        theta = self.angles[ang]
-        c, sn = np.cos(theta), np.sin(theta)
-        ds = (0.5 * (o_s0[:n] + o_s1[:n]) - 0.5 * (S - 1)) * g.cell
-        dr = (o_row[:n] - 0.5 * (R - 1)) * g.cell
-        out = Handles(
-            x=self.centre[0] + ds * c - dr * sn,
-            y=self.centre[1] + ds * sn + dr * c,
-            z=np.maximum(o_h0[:n], o_h1[:n]),
-            angle=theta,
-            opening=gm.opening_of_span(o_s1[:n] - o_s0[:n]),
-            extra=np.zeros(n),
-            weight=o_w[:n],
-        )
-        if unknown is not None:
-            unknown = np.asarray(unknown, dtype=bool)
-            if unknown.shape != g.shape:
-                raise ValueError(f"unknown must have shape {g.shape}, got {unknown.shape}")
-            i, j = g.to_cell(out.x, out.y)
-            i = np.clip(np.rint(i).astype(np.int64), 0, g.ny - 1)
-            j = np.clip(np.rint(j).astype(np.int64), 0, g.nx - 1)
-            out = out.take(~unknown[i, j])
-        return out
+        n = _search(flat, unk, self._tab, self._tab_off, self._row_off, self._lo, self._hi,
+                    self._vlo, self._vhi, self._rows, self._cols, self._cos, self._sin,
+                    self.centre[0], self.centre[1], g.x0, g.y0, g.cell, g.ny, g.nx,
+                    gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
+                    np.float32(min_rise), unknown is not None,
+                    cols["ang"], cols["row"], cols["s0"], cols["s1"], cols["x"], cols["y"],
+                    cols["z"], cols["opening"], cols["weight"], cols["top"])
+        return {k: v[:n].copy() for k, v in cols.items()}
+
+    def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
+                 min_rise: float = 0.0, merge_rows: bool = False,
+                 merge_dz: float = 0.005) -> Handles:
+        """Closed handles of hm (ny, nx) m; see ``find_handles``."""
+        # merging sees every handle; those centred on unknown cells go after it
+        c = self.search(hm, None if merge_rows else unknown, min_weight=min_weight,
+                        min_rise=min_rise)
+        if merge_rows and c["x"].size:
+            keep = merge_row_runs(c["ang"], c["row"], c["s0"], c["s1"], c["z"], merge_dz)
+            if unknown is not None:
+                keep = keep[~centred_on(unknown, self.grid, c["x"][keep], c["y"][keep])]
+            c = {k: v[keep] for k, v in c.items()}
+        n = c["x"].size
+        return Handles(x=c["x"], y=c["y"], z=c["z"], angle=self.angles[c["ang"]],
+                       opening=c["opening"], extra=np.zeros(n), weight=c["weight"])
 
 
 @lru_cache(maxsize=8)
@@ -461,20 +555,103 @@ def line_profiles(handles: Handles, hm, grid: Grid, gripper: GripperModel, margi
     return prof, np.full(n, margin, np.int64), margin + span
 
 
+@numba.njit(cache=True, nogil=True)
+def _extras_ok(hx, hy, ca, sa, span, z, lifts, lift_o, ks, ok, hm, x0, y0, cell, T, Wc,
+               margin, tol):  # pragma: no cover - compiled
+    """``allowed_extra_mask`` on ``line_profiles``, per handle, in one pass.
+
+    ok (N, E) arrives with o + e <= max_opening and is and-ed with the sweep
+    rule; lifts[n, k] = lift(o + 2 k cell), lift_o[n] = lift(o) of handle n. The line
+    profile is computed exactly as ``line_profiles`` does (nearest cells of
+    a Wc-wide strip, max across, then max over T along), on the handle's own
+    length span + 2 margin + 1.
+    """
+    ny, nx = hm.shape
+    kt = T // 2
+    kw = Wc // 2
+    n_max = 0
+    for n in range(span.size):
+        n_max = max(n_max, span[n])
+    K_max = n_max + 2 * margin + 1
+    raw = np.empty(K_max + 2 * kt, np.float64)
+    prof = np.empty(K_max, np.float64)
+    for n in range(span.size):
+        K = span[n] + 2 * margin + 1
+        c = ca[n]
+        s = sa[n]
+        for a in range(K + 2 * kt):
+            off = ((a - kt - margin) - 0.5 * span[n]) * cell
+            m = -np.inf
+            for w in range(Wc):
+                acr = (w - kw) * cell
+                x = hx[n] + off * c - acr * s
+                y = hy[n] + off * s + acr * c
+                i = int(np.rint((y - y0) / cell - 0.5))
+                j = int(np.rint((x - x0) / cell - 0.5))
+                inside = i >= 0 and i < ny and j >= 0 and j < nx
+                m = max(m, hm[i, j] if inside else 1000.0)     # 1000 m: OFF_MAP
+            raw[a] = m
+        for k in range(K):
+            m = raw[k]
+            for t in range(1, T):
+                m = max(m, raw[k + t])
+            prof[k] = m
+        s0 = margin
+        s1 = margin + span[n]
+        for q in range(ks.size):
+            if not ok[n, q]:
+                continue
+            k = ks[q]
+            good = s0 - k >= 0 and s1 + k < K
+            for st in range(k + 1):
+                if not good:
+                    break
+                tip = z[n] + lifts[n, st] - lift_o[n] + tol
+                good = prof[s0 - st] <= tip and prof[s1 + st] <= tip
+            ok[n, q] = good
+    return ok
+
+
+def allowed_extras(handles: Handles, hm, grid: Grid, gripper: GripperModel, *,
+                   tol: float = 0.0) -> np.ndarray:
+    """(N, E) bool: which of ``gripper.extra_openings`` each handle allows.
+
+    The rule of ``GripperModel.allowed_extra_openings`` on the handle's
+    ``line_profiles`` (tested equal to them), computed per handle in one
+    compiled pass without the (N, K) profiles.
+    """
+    n = len(handles)
+    e = np.asarray(gripper.extra_openings)
+    if n == 0:
+        return np.zeros((0, e.size), bool)
+    margin = math.ceil(max(gripper.extra_openings) / (2 * grid.cell)) + 1
+    span = gripper.span_of_opening(handles.opening)
+    o = gripper.opening_of_span(span)
+    ks = np.asarray([round(v / (2.0 * grid.cell)) for v in e], np.int64)
+    steps = np.arange(int(ks.max()) + 1)
+    lift_o = np.ascontiguousarray(gripper.lift(o), dtype=np.float64)
+    lifts = np.ascontiguousarray(gripper.lift(o[:, None] + 2.0 * steps * grid.cell),
+                                 dtype=np.float64)
+    ok = np.ascontiguousarray(o[:, None] + e[None, :] <= gripper.max_opening + 1e-9)
+    return _extras_ok(handles.x, handles.y, np.cos(handles.angle), np.sin(handles.angle),
+                      np.ascontiguousarray(span, np.int64), handles.z, lifts, lift_o, ks, ok,
+                      np.ascontiguousarray(hm, dtype=np.float64), grid.x0, grid.y0,
+                      grid.cell, gripper.thickness_cells, gripper.width_cells, margin,
+                      float(tol))
+
+
 def expand_extra_openings(handles: Handles, hm, grid: Grid, gripper: GripperModel,
                           *, tol: float = 0.0) -> Handles:
     """Each handle repeated once per extra opening it allows (extra set to it).
 
-    Uses GripperModel.allowed_extra_openings on the handle's max-filtered line
-    profile; e = 0 is kept whenever the opening fits max_opening.
+    Uses the rule of GripperModel.allowed_extra_openings on the handle's
+    max-filtered line profile (``allowed_extras``); e = 0 is kept whenever
+    the opening fits max_opening.
     """
     if len(handles) == 0:
         return handles
-    margin = math.ceil(max(gripper.extra_openings) / (2 * grid.cell)) + 1
-    prof, s0, s1 = line_profiles(handles, hm, grid, gripper, margin)
-    ok = gripper.allowed_extra_mask(prof, s0, s1, handles.z, tol=tol)     # (N, E)
+    ok = allowed_extras(handles, hm, grid, gripper, tol=tol)
     idx, q = np.nonzero(ok)
-    extra = np.asarray(gripper.extra_openings)[q]
     out = handles.take(np.asarray(idx, dtype=np.int64))
-    out.extra = np.asarray(extra, dtype=np.float64)
+    out.extra = np.asarray(gripper.extra_openings, dtype=np.float64)[q]
     return out

@@ -36,23 +36,31 @@ from zenpickd.perception.grid import Grid
 
 
 @numba.njit(cache=True, nogil=True)
-def _project_points(depth, p0, cvec, x0, y0, cell, ny, nx, max_height, top, count):
+def _project_points(depth, m, x0, y0, cell, ny, nx, max_height, top, count):
+    """Every valid pixel (u, v, d) to the gantry, M [u v 1/d 1]; its cell keeps
+    the highest z. M's terms in u and v are summed per pixel (cheaper than
+    reading a cached per-pixel table from memory)."""
     h, w = depth.shape
+    inv_cell = 1.0 / cell
     for v in range(h):
+        r0 = m[0, 1] * v + m[0, 3]
+        r1 = m[1, 1] * v + m[1, 3]
+        r2 = m[2, 1] * v + m[2, 3]
+        r3 = m[3, 1] * v + m[3, 3]
         for u in range(w):
             d = depth[v, u]
             if not d > 0.0:          # 0, negative or NaN: invalid
                 continue
-            k = v * w + u
             iw = 1.0 / d
-            h3 = p0[k, 3] + cvec[3] * iw
+            h3 = m[3, 0] * u + r3 + m[3, 2] * iw
             if h3 == 0.0:
                 continue
-            x = (p0[k, 0] + cvec[0] * iw) / h3
-            y = (p0[k, 1] + cvec[1] * iw) / h3
-            z = (p0[k, 2] + cvec[2] * iw) / h3
-            fj = (x - x0) / cell
-            fi = (y - y0) / cell
+            ih = 1.0 / h3
+            x = (m[0, 0] * u + r0 + m[0, 2] * iw) * ih
+            y = (m[1, 0] * u + r1 + m[1, 2] * iw) * ih
+            z = (m[2, 0] * u + r2 + m[2, 2] * iw) * ih
+            fj = (x - x0) * inv_cell
+            fi = (y - y0) * inv_cell
             if fj < 0.0 or fi < 0.0:
                 continue
             j = int(fj)
@@ -153,14 +161,15 @@ class HeightmapProjector:
     """Precomputed projection of one camera calibration onto one grid.
 
     calib: the camera-to-gantry map; grid: the heightmap grid; image_shape:
-    (H, W) of the depth images. Per-pixel and per-cell homogeneous terms are
-    cached, so ``__call__`` costs one pass over the pixels plus a short
-    bisection over the cells no pixel landed in.
+    (H, W) of the depth images. Per-cell homogeneous terms are cached (per
+    pixel they are cheaper summed than read), so ``__call__`` costs one pass
+    over the pixels plus a short scan and bisection over the cells no pixel
+    landed in.
     """
 
     def __init__(self, calib: ProjectiveCalibration, grid: Grid, image_shape: tuple[int, int],
                  *, max_height: float = 0.6, depth_tol: float = 0.005,
-                 noise_coeff: float = 1.4e-3, n_iter: int = 10,
+                 noise_coeff: float = 1.4e-3, n_iter: int = 6,
                  scan_dz: float = 0.02) -> None:
         if len(image_shape) != 2 or min(image_shape) < 1:
             raise ValueError(f"image_shape must be (H, W), got {image_shape}")
@@ -173,12 +182,7 @@ class HeightmapProjector:
         if not scan_dz > 0:
             raise ValueError(f"scan_dz must be > 0 m, got {scan_dz}")
         self.scan_dz = float(scan_dz)
-        H, W = self.image_shape
-        M = calib.matrix
-        v, u = np.mgrid[0:H, 0:W]
-        uv = np.stack([u.ravel(), v.ravel(), np.zeros(H * W), np.ones(H * W)], axis=1)
-        self._p0 = np.ascontiguousarray(uv @ M.T)         # (H*W, 4): M [u v 0 1]
-        self._c = np.ascontiguousarray(M[:, 2])           # times 1/z'
+        self._m = np.ascontiguousarray(calib.matrix, dtype=np.float64)
         Mi = calib.inverse_matrix
         xs, ys = grid.centres()
         X, Y = np.meshgrid(xs, ys)
@@ -204,8 +208,8 @@ class HeightmapProjector:
         top = np.zeros(g.shape, np.float32)
         count = np.zeros(g.shape, np.int32)
         unknown = np.zeros(g.shape, np.bool_)
-        _project_points(d, self._p0, self._c, g.x0, g.y0, g.cell, g.ny, g.nx,
-                        self.max_height, top, count)
+        _project_points(d, self._m, g.x0, g.y0, g.cell, g.ny, g.nx, self.max_height, top,
+                        count)
         _fill_unsampled(d, self._cell_a, self._b, count, top, unknown, self.max_height,
                         self.depth_tol, self.noise_coeff, self.n_iter, self.scan_dz)
         return top, unknown

@@ -56,10 +56,19 @@ def score_candidates(model, features: np.ndarray) -> np.ndarray:
     """Success scores (N,) in [0, 1] of features (N, F) from ``model``.
 
     ``model``: a scikit-learn classifier (``predict_proba``; the column of
-    class 1 is used) or the daemon's loaded model (``score(X)``).
+    class 1 is used) or the daemon's loaded model (``score(X)``, which is its
+    ``estimator``'s ``predict_proba``). A fitted sklearn forest with classes
+    [0, 1], given or as the loaded model's ``estimator``, is scored by its
+    compiled trees (``treescore``): the same numbers, ~2.5x faster.
     """
+    from zenpickd.perception.treescore import compiled
+
     if features.shape[0] == 0:
         return np.zeros(0)
+    est = model if hasattr(model, "predict_proba") else getattr(model, "estimator", None)
+    cf = compiled(est) if est is not None else None
+    if cf is not None and features.ndim == 2 and features.shape[1] == cf.n_features:
+        return cf.scores(features)
     if hasattr(model, "predict_proba"):
         p = np.asarray(model.predict_proba(features))
         classes = list(getattr(model, "classes_", [0, 1]))

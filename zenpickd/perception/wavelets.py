@@ -352,3 +352,219 @@ def _forward_chunk(x: np.ndarray, plan: _Plan, lowpass: np.ndarray, highpasses: 
         out = highpasses[lvl].view(np.float64).reshape(n, h2, w2, 12)
         _quads_to_complex(hor, diag, ver, out)
     lowpass[...] = rows(plan.lo_rows, cols(plan.lo_cols_t)).transpose(1, 0, 2)
+
+
+# ----------------------------------------------------------------------------
+# Magnitudes straight from the images (the feature path)
+# ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SparsePlan:
+    """The per-shape matrices of ``_Plan`` as sparse operators for one kernel.
+
+    Row-axis matrices (m x H) in CSR and column-axis matrices (W x w') in CSC
+    (per output column), all concatenated: matrix q's rows are
+    ``rptr[rbeg[q]] .. rptr[rbeg[q] + rn[q]]`` (and likewise for columns).
+    Per level l the row matrices are 3 l + (0: hi, 1: lo, 2: bp or hi) and
+    the column matrices 3 l + (0: lo, 1: hi, 2: bp or hi); the last of each
+    is the lowpass (base, without levels). Exact zeros are dropped (the
+    level-1 filters are 5-7 taps: their matrices are banded).
+    """
+
+    nlevels: int
+    bp: np.ndarray
+    rbeg: np.ndarray
+    rn: np.ndarray
+    rptr: np.ndarray
+    ridx: np.ndarray
+    rval: np.ndarray
+    cbeg: np.ndarray
+    cn: np.ndarray
+    cptr: np.ndarray
+    cidx: np.ndarray
+    cval: np.ndarray
+    offsets: np.ndarray     # feature offset of each level's magnitudes, then the lowpass
+    length: int             # values per image
+
+
+def _csr(mats: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+    beg, num, ptr, idx, val = [], [], [0], [], []
+    for m in mats:
+        beg.append(len(ptr) - 1)
+        num.append(m.shape[0])
+        for row in m:
+            nz = np.flatnonzero(row)
+            idx.extend(nz)
+            val.extend(row[nz])
+            ptr.append(len(idx))
+    return (np.asarray(beg, np.int64), np.asarray(num, np.int64), np.asarray(ptr, np.int64),
+            np.asarray(idx, np.int64), np.asarray(val, np.float32))
+
+
+@lru_cache(maxsize=64)
+def _sparse_plan(h: int, w: int, nlevels: int, biort: str, qshift: str) -> _SparsePlan:
+    p = _plan(h, w, nlevels, biort, qshift)
+    rows, cols, offs = [], [], [0]
+    for lv in range(nlevels):
+        rows += [p.rows_hi[lv], p.rows_lo[lv], p.rows_bp[lv] if p.bp[lv] else p.rows_hi[lv]]
+        cols += [p.cols_lo[lv], p.cols_hi[lv], p.cols_bp[lv] if p.bp[lv] else p.cols_hi[lv]]
+        offs.append(offs[-1] + (p.rows_hi[lv].shape[0] // 2) * (p.cols_lo[lv].shape[1] // 2) * 6)
+    if nlevels:
+        rows.append(p.lo_rows)
+        cols.append(p.lo_cols_t)
+    else:
+        rows.append(p.base_rows)
+        cols.append(p.base_cols_t)
+    length = offs[-1] + rows[-1].shape[0] * cols[-1].shape[1]
+    r = _csr(rows)
+    c = _csr([m.T for m in cols])
+    return _SparsePlan(nlevels, np.asarray(p.bp, np.bool_), *r, *c,
+                       np.asarray(offs, np.int64), int(length))
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _apply_cols(x, m, q, cbeg, cn, cptr, cidx, cval, t):  # pragma: no cover - compiled
+    """t[i, j, :m] = sum_k B_q[k, j] x[i, k, :m] (column-axis operator q)."""
+    H = x.shape[0]
+    for j in range(cn[q]):
+        r = cbeg[q] + j
+        for i in range(H):
+            for n in range(m):
+                t[i, j, n] = 0.0
+        for p in range(cptr[r], cptr[r + 1]):
+            k = cidx[p]
+            v = cval[p]
+            for i in range(H):
+                for n in range(m):
+                    t[i, j, n] += v * x[i, k, n]
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _apply_rows(t, m, wl, q, rbeg, rn, rptr, ridx, rval, b):  # pragma: no cover - compiled
+    """b[i, :wl, :m] = sum_k A_q[i, k] t[k, :wl, :m] (row-axis operator q)."""
+    for i in range(rn[q]):
+        r = rbeg[q] + i
+        for j in range(wl):
+            for n in range(m):
+                b[i, j, n] = 0.0
+        for p in range(rptr[r], rptr[r + 1]):
+            k = ridx[p]
+            v = rval[p]
+            for j in range(wl):
+                for n in range(m):
+                    b[i, j, n] += v * t[k, j, n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_magnitudes(b, m, h2, w2, k_minus, k_plus, out, c0, off):  # pragma: no cover
+    """q2c of one band product b (parity-ordered rows and columns): per quad
+    [[a, b], [c, d]] the magnitudes |(a - d) + j(b + c)| at complex index
+    k_minus and |(a + d) + j(b - c)| at k_plus, row-major (h2, w2, 6)."""
+    for i in range(h2):
+        for j in range(w2):
+            base = off + (i * w2 + j) * 6
+            for n in range(m):
+                a = b[i, j, n]
+                bb = b[i, w2 + j, n]
+                c = b[h2 + i, j, n]
+                d = b[h2 + i, w2 + j, n]
+                re = a - d
+                im = bb + c
+                out[c0 + n, base + k_minus] = np.sqrt(re * re + im * im)
+                re = a + d
+                im = bb - c
+                out[c0 + n, base + k_plus] = np.sqrt(re * re + im * im)
+
+
+@numba.njit(cache=True, nogil=True)
+def _magnitudes_kernel(x, nlevels, bp, rbeg, rn, rptr, ridx, rval, cbeg, cn, cptr, cidx,
+                       cval, offsets, out, chunk):  # pragma: no cover - compiled
+    """out[n] = the DTCWT magnitudes and lowpass of image x[n] (see
+    forward_magnitudes). Chunks of ``chunk`` images are laid out (H, W, n),
+    images innermost, so every filter tap is one long vector update; the
+    arithmetic is float32 (twice the lanes of float64)."""
+    N, H, W = x.shape
+    wmax = 1
+    hmax = 1
+    for q in range(cn.size):
+        wmax = max(wmax, cn[q])
+    for q in range(rn.size):
+        hmax = max(hmax, rn[q])
+    xb = np.empty((H, W, chunk), np.float32)
+    t1 = np.empty((H, wmax, chunk), np.float32)
+    t2 = np.empty((H, wmax, chunk), np.float32)
+    t3 = np.empty((H, wmax, chunk), np.float32)
+    b1 = np.empty((hmax, wmax, chunk), np.float32)
+    b2 = np.empty((hmax, wmax, chunk), np.float32)
+    b3 = np.empty((hmax, wmax, chunk), np.float32)
+    lowq = 3 * nlevels
+    for c0 in range(0, N, chunk):
+        m = min(chunk, N - c0)
+        for n in range(m):
+            for i in range(H):
+                for j in range(W):
+                    xb[i, j, n] = x[c0 + n, i, j]
+        for lv in range(nlevels):
+            q = 3 * lv
+            wl = cn[q]
+            _apply_cols(xb, m, q, cbeg, cn, cptr, cidx, cval, t1)          # cols lo
+            _apply_cols(xb, m, q + 1, cbeg, cn, cptr, cidx, cval, t2)      # cols hi
+            _apply_rows(t1, m, wl, q, rbeg, rn, rptr, ridx, rval, b1)      # hor: rows hi
+            _apply_rows(t2, m, wl, q + 1, rbeg, rn, rptr, ridx, rval, b2)  # ver: rows lo
+            if bp[lv]:
+                _apply_cols(xb, m, q + 2, cbeg, cn, cptr, cidx, cval, t3)
+                _apply_rows(t3, m, wl, q + 2, rbeg, rn, rptr, ridx, rval, b3)
+            else:
+                _apply_rows(t2, m, wl, q, rbeg, rn, rptr, ridx, rval, b3)  # diag: hi, hi
+            h2 = rn[q] // 2
+            w2 = wl // 2
+            _band_magnitudes(b1, m, h2, w2, 0, 5, out, c0, offsets[lv])
+            _band_magnitudes(b3, m, h2, w2, 1, 4, out, c0, offsets[lv])
+            _band_magnitudes(b2, m, h2, w2, 2, 3, out, c0, offsets[lv])
+        wl = cn[lowq]
+        _apply_cols(xb, m, lowq, cbeg, cn, cptr, cidx, cval, t1)
+        _apply_rows(t1, m, wl, lowq, rbeg, rn, rptr, ridx, rval, b1)
+        off = offsets[nlevels]
+        for i in range(rn[lowq]):
+            for j in range(wl):
+                for n in range(m):
+                    out[c0 + n, off + i * wl + j] = b1[i, j, n]
+
+
+#: Images per chunk of ``forward_magnitudes`` (its scratch stays in cache).
+MAG_CHUNK = 128
+
+
+def forward_magnitudes(
+    images,
+    nlevels: int = 3,
+    biort: str = "near_sym_a",
+    qshift: str = "qshift_a",
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """|highpass| of every level then the lowpass, per image: the features' layout.
+
+    images: (N, H, W) real. Returns (N, L) (``out`` if given: float32 or
+    float64, (N, L)): for each level the magnitudes of ``forward_batch``'s
+    highpasses[l][n] in row-major (h_l, w_l, 6) order, then lowpass[n]
+    row-major. One compiled pass over sparse operators in float32 (the
+    features are float32): equal to the magnitudes of ``forward_batch``'s
+    float64 bands to ~1e-6 of the images' scale (tested), about 3x faster
+    with no complex arrays.
+    """
+    x = np.ascontiguousarray(images, dtype=np.float64)
+    if x.ndim != 3 or min(x.shape[1:], default=0) < 1:
+        raise ValueError(f"images must be (N, H, W) with H, W >= 1, got shape {x.shape}")
+    if not isinstance(nlevels, int | np.integer) or nlevels < 0:
+        raise ValueError(f"nlevels must be an int >= 0, got {nlevels!r}")
+    sp = _sparse_plan(x.shape[1], x.shape[2], int(nlevels), biort, qshift)
+    if out is None:
+        out = np.empty((x.shape[0], sp.length))
+    elif out.shape != (x.shape[0], sp.length):
+        raise ValueError(f"out must be {(x.shape[0], sp.length)}, got {out.shape}")
+    if x.shape[0]:
+        _magnitudes_kernel(x, sp.nlevels, sp.bp, sp.rbeg, sp.rn, sp.rptr, sp.ridx, sp.rval,
+                           sp.cbeg, sp.cn, sp.cptr, sp.cidx, sp.cval, sp.offsets, out,
+                           MAG_CHUNK)
+    return out

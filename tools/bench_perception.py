@@ -139,6 +139,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-depth", type=int, default=None, help="max_depth override")
     ap.add_argument("--train", type=int, default=10_000, help="synthetic training rows")
     ap.add_argument("--predict-jobs", type=int, default=1, help="n_jobs when predicting")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="numba threads per plan (default: the planner's, one per core)")
     ap.add_argument("--dtcwt-n", type=int, default=600, help="images for the DTCWT ratio")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -151,7 +153,7 @@ def main(argv=None) -> int:
     F = feature_length(cfg)
     calib, depth = scene(args.seed, args.boxes, grid)
     model, source = train_model(F, args)
-    planner = Planner(calib, grid, GripperModel(cell=grid.cell), cfg)
+    planner = Planner(calib, grid, GripperModel(cell=grid.cell), cfg, threads=args.threads)
     rng = np.random.default_rng(args.seed)
 
     planner.plan(depth, model, rng)                      # warm: compile, caches
@@ -209,6 +211,7 @@ def main(argv=None) -> int:
         "loop_lag_ms_p99": round(lag["p99"], 2),
         "loop_lag_ms_max": round(lag["max"], 1),
         "predict_jobs": args.predict_jobs,
+        "threads": planner.threads,
         "candidates": int(statistics.median(n_cand)),
         "closed_handles": int(n_handles),
         "all_candidates": int(all_n),

@@ -37,6 +37,7 @@ import numpy as np
 
 from zenpickd.perception.grid import Grid
 from zenpickd.perception.handles_types import Handles
+from zenpickd.perception.parallel import section
 from zenpickd.perception.wavelets import forward_batch, forward_magnitudes
 
 __all__ = [
@@ -222,29 +223,48 @@ def _sample_raw(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel
                 out_h[s, r, k] = _bilinear(hm, fi, fj)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _sample_blocks(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
                    row_lo, row_hi, want_unknown, out_hc, out_uc):  # pragma: no cover
     """Strips averaged over column blocks of d (the last column repeated to
     fill): out_hc (S, n_rows, ceil(n_cols / d)) float64 heights and, if
     want_unknown, out_uc the unknown fractions; the same samples as
-    ``_sample_raw``, summed in the same order, without storing them."""
+    ``_sample_raw``, summed in the same order, without storing them. Strips
+    are shared among numba's threads."""
+    ny, nx = hm.shape
     rc = 0.5 * (n_rows - 1)
     kc = 0.5 * (n_cols - 1)
     nb = out_hc.shape[2]
     inv_d = 1.0 / d
-    row_h = np.empty(n_cols)
-    row_u = np.empty(n_cols)
-    for s in range(cx.shape[0]):
+    for s in numba.prange(cx.shape[0]):
+        row_h = np.empty(n_cols)
+        row_u = np.empty(n_cols)
         for r in range(row_lo[s], row_hi[s]):
             fi0, fj0, di, dj = _strip_row(x0, y0, cell, cx[s], cy[s], ca[s], sa[s], rc, kc,
                                           pixel, r)
-            for k in range(n_cols):
-                fi = fi0 + k * di
-                fj = fj0 + k * dj
-                row_h[k] = _bilinear(hm, fi, fj)
-                if want_unknown:
-                    row_u[k] = _nearest_flag(unknown, fi, fj)
+            fi1 = fi0 + (n_cols - 1) * di
+            fj1 = fj0 + (n_cols - 1) * dj
+            if (min(fi0, fi1) >= 0.0 and max(fi0, fi1) < ny - 1.0 and min(fj0, fj1) >= 0.0
+                    and max(fj0, fj1) < nx - 1.0):
+                # the whole row lies inside: no clamping (the same arithmetic)
+                for k in range(n_cols):
+                    fi = fi0 + k * di
+                    fj = fj0 + k * dj
+                    i0 = int(fi)
+                    j0 = int(fj)
+                    ti = fi - i0
+                    tj = fj - j0
+                    a = hm[i0, j0]
+                    top = a + tj * (hm[i0, j0 + 1] - a)
+                    c = hm[i0 + 1, j0]
+                    bot = c + tj * (hm[i0 + 1, j0 + 1] - c)
+                    row_h[k] = top + ti * (bot - top)
+            else:
+                for k in range(n_cols):
+                    row_h[k] = _bilinear(hm, fi0 + k * di, fj0 + k * dj)
+            if want_unknown:
+                for k in range(n_cols):
+                    row_u[k] = _nearest_flag(unknown, fi0 + k * di, fj0 + k * dj)
             for b in range(nb):
                 acc_h = 0.0
                 acc_u = 0.0
@@ -259,21 +279,45 @@ def _sample_blocks(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pi
 
 
 @numba.njit(cache=True, nogil=True)
-def _cut_blocks(hc, strip, row0, z, d, n_out, out):  # pragma: no cover - compiled
-    """Row-block means of slice windows, minus z: out[m, i, j] = mean over
-    hc[strip[m], row0[m] + i d + t, j], t < d, minus z[m]. hc (S, L, w);
-    strip, row0, z (M,); out (M, n_out, w)."""
-    inv_d = 1.0 / d
+def _row_sums(hc, d, lo, hi, out):  # pragma: no cover - compiled
+    """out[s, r, j] = hc[s, r, j] + ... + hc[s, r + d - 1, j] (in that order) for
+    lo[s] <= r <= hi[s] - d: every row block a window of strip s can start at."""
     w = hc.shape[2]
+    for s in range(hc.shape[0]):
+        for r in range(lo[s], hi[s] - d + 1):
+            for j in range(w):
+                acc = 0.0
+                for t in range(d):
+                    acc += hc[s, r + t, j]
+                out[s, r, j] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _cut_blocks(sums, strip, row0, z, d, n_out, out):  # pragma: no cover - compiled
+    """Row-block means of slice windows, minus z: out[m, i, j] =
+    sums[strip[m], row0[m] + i d, j] / d - z[m] (``_row_sums``); strip,
+    row0, z (M,); out (M, n_out, w)."""
+    inv_d = 1.0 / d
+    w = sums.shape[2]
     for m in range(strip.shape[0]):
         s = strip[m]
         for i in range(n_out):
             r = row0[m] + i * d
             for j in range(w):
-                acc = 0.0
-                for t in range(d):
-                    acc += hc[s, r + t, j]
-                out[m, i, j] = acc * inv_d - z[m]
+                out[m, i, j] = sums[s, r, j] * inv_d - z[m]
+
+
+def _groups(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of the columns ``keys`` (each (N,), compared exactly):
+    (index of each group's first row (G,), group of each row (N,))."""
+    order = np.lexsort(keys[::-1])
+    new = np.ones(order.size, bool)
+    if order.size:
+        new[1:] = np.any(np.stack([k[order][1:] != k[order][:-1] for k in keys]), axis=0)
+    group_sorted = np.cumsum(new) - 1
+    which = np.empty(order.size, np.int64)
+    which[order] = group_sorted
+    return order[new], which
 
 
 @numba.njit(cache=True, nogil=True)
@@ -336,10 +380,11 @@ class _Strips:
         hc = np.empty((len(b), n_rows, w))
         uc = np.empty((len(b), n_rows, w) if want_unknown else (1, 1, 1))
         lo, hi = self.rows(cfg, np.arange(len(b)))
-        _sample_blocks(self.hm, self.unknown, g.x0, g.y0, g.cell,
-                       np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]),
-                       np.cos(b[:, 2]), np.sin(b[:, 2]), n_rows, cfg.slice_cols, cfg.pixel,
-                       cfg.downsample, lo, hi, want_unknown, hc, uc)
+        with section():
+            _sample_blocks(self.hm, self.unknown, g.x0, g.y0, g.cell,
+                           np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]),
+                           np.cos(b[:, 2]), np.sin(b[:, 2]), n_rows, cfg.slice_cols,
+                           cfg.pixel, cfg.downsample, lo, hi, want_unknown, hc, uc)
         return hc, (uc if want_unknown else None)
 
     def window_rows(self, i) -> np.ndarray:
@@ -372,13 +417,8 @@ def _strips(hm, unknown, grid: Grid, handles: Handles, cfg: FeatureConfig) -> _S
     gap = handles.opening + handles.extra + cfg.finger_thickness
     offset = np.maximum(np.rint(0.5 * gap / cfg.pixel).astype(np.int64), 0)
     margin = int(offset.max()) if n else 0
-    if n:
-        base, strip = np.unique(
-            np.stack([handles.x, handles.y, handles.angle], axis=1), axis=0, return_inverse=True
-        )
-        strip = strip.reshape(-1)
-    else:
-        base, strip = np.zeros((0, 3)), np.zeros(0, np.int64)
+    first, strip = _groups(handles.x, handles.y, handles.angle)
+    base = np.stack([handles.x[first], handles.y[first], handles.angle[first]], axis=1)
     return _Strips(hm, unk, grid, base, strip, offset, margin, handles.z.copy())
 
 
@@ -533,18 +573,21 @@ def compute_features(hm, unknown, grid: Grid, handles: Handles,
     if n == 0:
         return np.empty((0, feature_length(cfg)), np.float32), cs
     hc, uc = st.blocks(cfg, cfg.use_unknown)
-    row0 = st.window_rows(np.arange(n))                       # (n, 3)
+    lo, hi = st.rows(cfg, np.arange(len(st.base)))
+    sums = np.empty_like(hc)
+    _row_sums(hc, d, lo, hi, sums)
+    row0 = np.ascontiguousarray(st.window_rows(np.arange(n)).reshape(-1))     # (3n,)
     h, w = cfg.small_shape
     # distinct (strip, first row, z): one image each
-    key = np.stack([np.repeat(st.strip, N_SLICES), row0.reshape(-1),
-                    np.repeat(st.z, N_SLICES).view(np.int64)], axis=1)
-    uniq, which = np.unique(key, axis=0, return_inverse=True)
-    images = np.empty((len(uniq), h, w))
-    _cut_blocks(hc, np.ascontiguousarray(uniq[:, 0]), np.ascontiguousarray(uniq[:, 1]),
-                np.ascontiguousarray(uniq[:, 2]).view(np.float64), d, h, images)
+    strip3 = np.repeat(st.strip, N_SLICES)
+    z3 = np.repeat(st.z, N_SLICES)
+    first, which = _groups(strip3, row0, z3)
+    images = np.empty((len(first), h, w))
+    _cut_blocks(sums, strip3[first], row0[first], z3[first], d, h, images)
     small_u = None
     if cfg.use_unknown:
+        usums = np.empty_like(uc)
+        _row_sums(uc, d, lo, hi, usums)
         small_u = np.empty((n * N_SLICES, h, w))
-        _cut_blocks(uc, np.repeat(st.strip, N_SLICES), np.ascontiguousarray(row0.reshape(-1)),
-                    np.zeros(n * N_SLICES), d, h, small_u)
+        _cut_blocks(usums, strip3, row0, np.zeros(n * N_SLICES), d, h, small_u)
     return _assemble(images, which.reshape(n, N_SLICES), small_u, handles, cfg), cs

@@ -20,6 +20,7 @@ from scipy import ndimage
 from zenpickd.gripper import GripperModel
 from zenpickd.perception.grid import Grid
 from zenpickd.perception.handles_types import Handles
+from zenpickd.perception.parallel import section
 
 OFF_MAP = np.float32(1e3)        # height of cells outside the heightmap (m)
 
@@ -143,37 +144,31 @@ def closed_handles_on_line(h, *, min_rise: float = 0.0) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _search(hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, n_rows, n_cols,
-            cos_a, sin_a, centre_x, centre_y, x0, y0, cell, ny, nx, T, Wc, max_span,
-            min_weight, min_rise, use_unknown, o_ang, o_row, o_s0, o_s1, o_x, o_y, o_z,
-            o_open, o_w, o_top):  # pragma: no cover - compiled
-    """Closed handles of every angle, written compactly to o_*; returns their number.
+def _search_angle(a, hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, n_rows,
+                  n_cols, cos_a, sin_a, centre_x, centre_y, x0, y0, cell, ny, nx, T, Wc,
+                  max_span, min_weight, min_rise, use_unknown, img, pre, suf, o_ang, o_row,
+                  o_s0, o_s1, o_x, o_y, o_z, o_open, o_w, o_top, n):  # pragma: no cover
+    """Closed handles of angle a, written to o_* from index n; returns the new n.
 
-    Per angle a the heightmap is gathered (nearest cell, table ``tab``) onto
-    its rotated grid of n_rows[a] x n_cols[a] cells, only where a rotated
-    row lies on the map (cells [lo, hi) of the row). A line cell s of row r
-    is *valid* when the whole finger footprint (Wc rows across, T cells
-    along) lies on the map: s in [vlo, vhi) of the row, precomputed; any
-    other cell is off the map for the finger (no handle may touch it), so
-    nothing outside the valid cells is filtered or searched. Within them a
-    height >= OFF_MAP (a NaN cell) splits the line. The max over the finger
-    width is van Herk / Gil-Werman's (prefix and suffix maxima in blocks of
-    Wc rows: three comparisons per cell whatever the width); the max along
-    the line doubles its window. A row whose valid heights stay within
-    min_rise has no handle and is not searched. Per handle: its angle
-    index, row, contacts (s0, s1), centre (x, y) in gantry m, z, opening
-    (m), weight and the interior's highest max-filtered height (m).
+    The heightmap is gathered (nearest cell, table ``tab``) onto the angle's
+    rotated grid of n_rows[a] x n_cols[a] cells, only where a rotated row
+    lies on the map (cells [lo, hi) of the row). A line cell s of row r is
+    *valid* when the whole finger footprint (Wc rows across, T cells along)
+    lies on the map: s in [vlo, vhi) of the row, precomputed; any other cell
+    is off the map for the finger (no handle may touch it), so nothing
+    outside the valid cells is filtered or searched. Within them a height
+    >= OFF_MAP (a NaN cell) splits the line. The max over the finger width is
+    van Herk / Gil-Werman's (prefix and suffix maxima in blocks of Wc rows:
+    three comparisons per cell whatever the width); the max along the line
+    doubles its window. A row whose valid heights stay within min_rise has no
+    handle and is not searched. Per handle: its angle index, row, contacts
+    (s0, s1), centre (x, y) in gantry m, z, opening (m), weight and the
+    interior's highest max-filtered height (m). img, pre, suf: scratch of at
+    least n_rows[a] * n_cols[a] cells.
     """
     kt = T // 2
     kw = Wc // 2
-    r_max = 0
-    s_max = 0
-    for a in range(n_rows.size):
-        r_max = max(r_max, n_rows[a])
-        s_max = max(s_max, n_cols[a])
-    img = np.empty(r_max * s_max, np.float32)
-    pre = np.empty(r_max * s_max, np.float32)
-    suf = np.empty(r_max * s_max, np.float32)
+    s_max = n_cols[a]
     work = np.empty(s_max, np.float32)
     line = np.empty(s_max, np.float32)
     rv = np.empty(s_max + 1, np.float32)
@@ -184,100 +179,116 @@ def _search(hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, n_rows, n
     p0 = np.empty(s_max, np.int64)
     p1 = np.empty(s_max, np.int64)
     pm = np.empty(s_max, np.float32)
-    n = 0
-    for a in range(n_rows.size):
-        R = n_rows[a]
-        S = n_cols[a]
-        base = row_off[a]
-        ca = cos_a[a]
-        sa = sin_a[a]
-        for r in range(R):
-            q = base + r
-            t0 = tab_off[q] - lo[q]
-            o = r * S
+    R = n_rows[a]
+    S = n_cols[a]
+    base = row_off[a]
+    ca = cos_a[a]
+    sa = sin_a[a]
+    for r in range(R):
+        q = base + r
+        t0 = tab_off[q] - lo[q]
+        o = r * S
+        for s in range(lo[q], hi[q]):
+            img[o + s] = hm_flat[tab[t0 + s]]
+    # prefix / suffix maxima over blocks of Wc rows, on each row's map cells:
+    # a window of Wc rows spans at most two blocks, max(suf[r - kw], pre[r + kw])
+    for r in range(R):
+        q = base + r
+        o = r * S
+        if r % Wc == 0:
             for s in range(lo[q], hi[q]):
-                img[o + s] = hm_flat[tab[t0 + s]]
-        # prefix / suffix maxima over blocks of Wc rows, on each row's map cells:
-        # a window of Wc rows spans at most two blocks, max(suf[r - kw], pre[r + kw])
-        for r in range(R):
-            q = base + r
-            o = r * S
-            if r % Wc == 0:
-                for s in range(lo[q], hi[q]):
-                    pre[o + s] = img[o + s]
-            else:
-                for s in range(lo[q], hi[q]):
-                    pre[o + s] = max(pre[o - S + s], img[o + s])
-        for r in range(R - 1, -1, -1):
-            q = base + r
-            o = r * S
-            if r % Wc == Wc - 1 or r == R - 1:
-                for s in range(lo[q], hi[q]):
-                    suf[o + s] = img[o + s]
-            else:
-                for s in range(lo[q], hi[q]):
-                    suf[o + s] = max(suf[o + S + s], img[o + s])
-        for r in range(kw, R - kw):
-            q = base + r
-            v0 = vlo[q]
-            v1 = vhi[q]
-            if v1 - v0 < 3:
+                pre[o + s] = img[o + s]
+        else:
+            for s in range(lo[q], hi[q]):
+                pre[o + s] = max(pre[o - S + s], img[o + s])
+    for r in range(R - 1, -1, -1):
+        q = base + r
+        o = r * S
+        if r % Wc == Wc - 1 or r == R - 1:
+            for s in range(lo[q], hi[q]):
+                suf[o + s] = img[o + s]
+        else:
+            for s in range(lo[q], hi[q]):
+                suf[o + s] = max(suf[o + S + s], img[o + s])
+    for r in range(kw, R - kw):
+        q = base + r
+        v0 = vlo[q]
+        v1 = vhi[q]
+        if v1 - v0 < 3:
+            continue
+        oq = (r - kw) * S
+        op = (r + kw) * S
+        for s in range(v0 - kt, v1 + kt):
+            work[s] = max(suf[oq + s], pre[op + s])
+        width = 1
+        while 2 * width <= T:
+            for s in range(v0 - kt, v1 + kt - width):
+                work[s] = max(work[s], work[s + width])
+            width *= 2
+        # work[s] = max over [s, s + width); two such windows cover T cells
+        L = v1 - v0
+        b = kt - width + 1
+        lo_h = np.inf
+        hi_h = -np.inf
+        for i in range(L):
+            m = max(work[v0 + i - kt], work[v0 + i + b])
+            line[i] = m
+            lo_h = min(lo_h, m)
+            hi_h = max(hi_h, m)
+        if hi_h - lo_h < min_rise:
+            continue
+        dr = (r - 0.5 * (R - 1)) * cell
+        k = _run_pairs(line, 0, L, rv, rs, stack, hst, cover, p0, p1, pm, max_span,
+                       min_rise)
+        for e in range(k):
+            s0 = p0[e]
+            s1 = p1[e]
+            h0 = line[s0]
+            h1 = line[s1]
+            hc = max(h0, h1)
+            wgt = (line[s0 + 1] - h0) + (line[s1 - 1] - h1)
+            if wgt < min_weight:
                 continue
-            oq = (r - kw) * S
-            op = (r + kw) * S
-            for s in range(v0 - kt, v1 + kt):
-                work[s] = max(suf[oq + s], pre[op + s])
-            width = 1
-            while 2 * width <= T:
-                for s in range(v0 - kt, v1 + kt - width):
-                    work[s] = max(work[s], work[s + width])
-                width *= 2
-            # work[s] = max over [s, s + width); two such windows cover T cells
-            L = v1 - v0
-            b = kt - width + 1
-            lo_h = np.inf
-            hi_h = -np.inf
-            for i in range(L):
-                m = max(work[v0 + i - kt], work[v0 + i + b])
-                line[i] = m
-                lo_h = min(lo_h, m)
-                hi_h = max(hi_h, m)
-            if hi_h - lo_h < min_rise:
-                continue
-            dr = (r - 0.5 * (R - 1)) * cell
-            k = _run_pairs(line, 0, L, rv, rs, stack, hst, cover, p0, p1, pm, max_span,
-                           min_rise)
-            for e in range(k):
-                s0 = p0[e]
-                s1 = p1[e]
-                h0 = line[s0]
-                h1 = line[s1]
-                hc = max(h0, h1)
-                wgt = (line[s0 + 1] - h0) + (line[s1 - 1] - h1)
-                if wgt < min_weight:
+            g0 = s0 + v0
+            g1 = s1 + v0
+            ds = (0.5 * (g0 + g1) - 0.5 * (S - 1)) * cell
+            x = centre_x + ds * ca - dr * sa
+            y = centre_y + ds * sa + dr * ca
+            if use_unknown:
+                ii = min(max(int(np.rint((y - y0) / cell - 0.5)), 0), ny - 1)
+                jj = min(max(int(np.rint((x - x0) / cell - 0.5)), 0), nx - 1)
+                if unknown[ii, jj]:
                     continue
-                g0 = s0 + v0
-                g1 = s1 + v0
-                ds = (0.5 * (g0 + g1) - 0.5 * (S - 1)) * cell
-                x = centre_x + ds * ca - dr * sa
-                y = centre_y + ds * sa + dr * ca
-                if use_unknown:
-                    ii = min(max(int(np.rint((y - y0) / cell - 0.5)), 0), ny - 1)
-                    jj = min(max(int(np.rint((x - x0) / cell - 0.5)), 0), nx - 1)
-                    if unknown[ii, jj]:
-                        continue
-                o_ang[n] = a
-                o_row[n] = r
-                o_s0[n] = g0
-                o_s1[n] = g1
-                o_x[n] = x
-                o_y[n] = y
-                o_z[n] = hc
-                o_open[n] = max(g1 - g0 - T, 0) * cell
-                o_w[n] = wgt
-                o_top[n] = pm[e]
-                n += 1
+            o_ang[n] = a
+            o_row[n] = r
+            o_s0[n] = g0
+            o_s1[n] = g1
+            o_x[n] = x
+            o_y[n] = y
+            o_z[n] = hc
+            o_open[n] = max(g1 - g0 - T, 0) * cell
+            o_w[n] = wgt
+            o_top[n] = pm[e]
+            n += 1
     return n
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _search(hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, n_rows, n_cols,
+            cos_a, sin_a, centre_x, centre_y, x0, y0, cell, ny, nx, T, Wc, max_span,
+            min_weight, min_rise, use_unknown, scratch, o_start, counts, o_ang, o_row, o_s0,
+            o_s1, o_x, o_y, o_z, o_open, o_w, o_top):  # pragma: no cover - compiled
+    """``_search_angle`` for every angle, the angles shared among numba's
+    threads; angle a writes from o_start[a] and leaves its count in
+    counts[a]. scratch (threads, 3, cells): each thread's img, pre, suf."""
+    for a in numba.prange(n_rows.size):
+        t = numba.get_thread_id()
+        n = _search_angle(a, hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi,
+                          n_rows, n_cols, cos_a, sin_a, centre_x, centre_y, x0, y0, cell,
+                          ny, nx, T, Wc, max_span, min_weight, min_rise, use_unknown,
+                          scratch[t, 0], scratch[t, 1], scratch[t, 2], o_ang, o_row, o_s0,
+                          o_s1, o_x, o_y, o_z, o_open, o_w, o_top, o_start[a])
+        counts[a] = n - o_start[a]
 
 
 def merge_row_runs(ang, row, s0, s1, z, dz: float) -> np.ndarray:
@@ -374,8 +385,11 @@ class HandleFinder:
         self._tab = np.concatenate(tabs).astype(np.int32)
         self._tab_off = np.concatenate([[0], np.cumsum(self._hi - np.minimum(self._lo, self._hi))
                                         [:-1]]).astype(np.int64)
-        #: at most one handle per valid cell
-        self._cap = int(np.sum(self._vhi - self._vlo))
+        # at most one handle per valid cell: angle a writes from _start[a]
+        per_angle = np.add.reduceat(self._vhi - self._vlo, self._row_off)
+        self._start = np.concatenate([[0], np.cumsum(per_angle)[:-1]]).astype(np.int64)
+        self._cap = int(per_angle.sum())
+        self._cells = int(np.max(self._rows * self._cols))
         self._local = threading.local()
 
     def rotated_to_gantry(self, angle: float, r, s, R: int, S: int):
@@ -395,7 +409,9 @@ class HandleFinder:
         bufs = getattr(self._local, "bufs", None)
         if bufs is None:
             cap = self._cap
-            bufs = {k: np.empty(cap, np.int32) for k in ("ang", "row", "s0", "s1")}
+            bufs = {"scratch": np.empty((numba.config.NUMBA_NUM_THREADS, 3, self._cells),
+                                        np.float32)}
+            bufs.update({k: np.empty(cap, np.int32) for k in ("ang", "row", "s0", "s1")})
             bufs.update({k: np.empty(cap, np.float64) for k in ("x", "y", "opening")})
             bufs.update({k: np.empty(cap, np.float32) for k in ("z", "weight", "top")})
             self._local.bufs = bufs
@@ -419,15 +435,20 @@ class HandleFinder:
             if unk.shape != g.shape:
                 raise ValueError(f"unknown must have shape {g.shape}, got {unk.shape}")
         cols = self._buffers()
+        counts = np.zeros(self.n_angles, np.int64)
         gm = self.gripper
-        n = _search(flat, unk, self._tab, self._tab_off, self._row_off, self._lo, self._hi,
+        with section():
+            _search(flat, unk, self._tab, self._tab_off, self._row_off, self._lo, self._hi,
                     self._vlo, self._vhi, self._rows, self._cols, self._cos, self._sin,
                     self.centre[0], self.centre[1], g.x0, g.y0, g.cell, g.ny, g.nx,
-                    gm.thickness_cells, gm.width_cells, gm.max_span(), np.float32(min_weight),
-                    np.float32(min_rise), unknown is not None,
-                    cols["ang"], cols["row"], cols["s0"], cols["s1"], cols["x"], cols["y"],
-                    cols["z"], cols["opening"], cols["weight"], cols["top"])
-        return {k: v[:n].copy() for k, v in cols.items()}
+                    gm.thickness_cells, gm.width_cells, gm.max_span(),
+                    np.float32(min_weight), np.float32(min_rise), unknown is not None,
+                    cols["scratch"], self._start, counts, cols["ang"], cols["row"], cols["s0"],
+                    cols["s1"], cols["x"], cols["y"], cols["z"], cols["opening"],
+                    cols["weight"], cols["top"])
+        parts = [slice(s, s + c) for s, c in zip(self._start, counts)]
+        return {k: np.concatenate([v[p] for p in parts]) for k, v in cols.items()
+                if k != "scratch"}
 
     def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
                  min_rise: float = 0.0, merge_rows: bool = False,

@@ -33,16 +33,18 @@ import numpy as np
 
 from zenpickd.calibration import ProjectiveCalibration
 from zenpickd.perception.grid import Grid
+from zenpickd.perception.parallel import section
 
 
 @numba.njit(cache=True, nogil=True)
-def _project_points(depth, m, x0, y0, cell, ny, nx, max_height, top, count):
-    """Every valid pixel (u, v, d) to the gantry, M [u v 1/d 1]; its cell keeps
-    the highest z. M's terms in u and v are summed per pixel (cheaper than
-    reading a cached per-pixel table from memory)."""
+def _project_rows(depth, v0, v1, m, x0, y0, cell, ny, nx, max_height, top,
+                  count):  # pragma: no cover - compiled
+    """Every valid pixel (u, v, d) of image rows [v0, v1) to the gantry,
+    M [u v 1/d 1]; its cell keeps the highest z. M's terms in u and v are
+    summed per pixel (cheaper than reading a cached per-pixel table)."""
     h, w = depth.shape
     inv_cell = 1.0 / cell
-    for v in range(h):
+    for v in range(v0, v1):
         r0 = m[0, 1] * v + m[0, 3]
         r1 = m[1, 1] * v + m[1, 3]
         r2 = m[2, 1] * v + m[2, 3]
@@ -72,6 +74,30 @@ def _project_points(depth, m, x0, y0, cell, ny, nx, max_height, top, count):
             if count[i, j] == 0 or z > top[i, j]:
                 top[i, j] = z
             count[i, j] += 1
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _project_points(depth, m, x0, y0, cell, ny, nx, max_height, tops, counts, top,
+                    count):  # pragma: no cover - compiled
+    """``_project_rows`` over bands of image rows, one band per numba thread
+    into its own tops[p] / counts[p]; then per cell the highest of the bands
+    that saw it, and their total count, into top / count."""
+    parts = tops.shape[0]
+    h = depth.shape[0]
+    for p in numba.prange(parts):
+        _project_rows(depth, p * h // parts, (p + 1) * h // parts, m, x0, y0, cell, ny, nx,
+                      max_height, tops[p], counts[p])
+    for i in numba.prange(ny):
+        for j in range(nx):
+            n = 0
+            z = np.float32(0.0)
+            for p in range(parts):
+                c = counts[p, i, j]
+                if c > 0 and (n == 0 or tops[p, i, j] > z):
+                    z = tops[p, i, j]
+                n += c
+            top[i, j] = z
+            count[i, j] = n
 
 
 @numba.njit(cache=True, nogil=True)
@@ -107,11 +133,13 @@ def _column_f(depth, a, b, z, depth_tol, noise_coeff):
     return zp - d, depth_tol + 3.0 * noise_coeff * d * d
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _fill_unsampled(depth, cell_a, b, count, top, unknown, max_height, depth_tol,
-                    noise_coeff, n_iter, scan_dz):
+                    noise_coeff, n_iter, scan_dz):  # pragma: no cover - compiled
+    """Maximum possible height and the unknown flag of every cell no pixel
+    landed in (see the module docstring); rows shared among numba's threads."""
     ny, nx = count.shape
-    for i in range(ny):
+    for i in numba.prange(ny):
         for j in range(nx):
             if count[i, j] > 0:
                 continue
@@ -208,10 +236,14 @@ class HeightmapProjector:
         top = np.zeros(g.shape, np.float32)
         count = np.zeros(g.shape, np.int32)
         unknown = np.zeros(g.shape, np.bool_)
-        _project_points(d, self._m, g.x0, g.y0, g.cell, g.ny, g.nx, self.max_height, top,
-                        count)
-        _fill_unsampled(d, self._cell_a, self._b, count, top, unknown, self.max_height,
-                        self.depth_tol, self.noise_coeff, self.n_iter, self.scan_dz)
+        parts = max(1, numba.get_num_threads())
+        tops = np.zeros((parts, *g.shape), np.float32)
+        counts = np.zeros((parts, *g.shape), np.int32)
+        with section():
+            _project_points(d, self._m, g.x0, g.y0, g.cell, g.ny, g.nx, self.max_height,
+                            tops, counts, top, count)
+            _fill_unsampled(d, self._cell_a, self._b, count, top, unknown, self.max_height,
+                            self.depth_tol, self.noise_coeff, self.n_iter, self.scan_dz)
         return top, unknown
 
 

@@ -7,6 +7,7 @@ the benchmark and the tools call it directly.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -93,13 +94,16 @@ class Planner:
         cell's picks achieve; denoise: search the handles
     (and check their extra openings) on the 3 x 3 median of the heightmap
     (features still see the heightmap itself); min_rise, min_weight: the
-    handle filter of ``find_handles`` (m).
+    handle filter of ``find_handles`` (m); threads: numba threads the
+    compiled stages share within one plan (None: numba's default, one per
+    core; 1: all on the calling thread).
     """
 
     def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
                  n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
                  p_low: float = 0.05, low_rel: float = 0.0, denoise: bool = True,
-                 min_rise: float | None = None, min_weight: float = 0.0) -> None:
+                 min_rise: float | None = None, min_weight: float = 0.0,
+                 threads: int | None = None) -> None:
         from zenpickd.perception.handles import MIN_RISE
 
         if not isinstance(grid, Grid):
@@ -118,6 +122,12 @@ class Planner:
         if not self.min_rise >= 0 or not self.min_weight >= 0:
             raise ValueError(f"min_rise and min_weight must be >= 0 m, got {self.min_rise}, "
                              f"{self.min_weight}")
+        import numba
+
+        if threads is not None and not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
+            raise ValueError(f"threads must be in [1, {numba.config.NUMBA_NUM_THREADS}], "
+                             f"got {threads}")
+        self.threads = numba.config.NUMBA_NUM_THREADS if threads is None else int(threads)
         self._projector = None
 
     @property
@@ -150,16 +160,33 @@ class Planner:
         instead of the weighted sample of n_sample; then, to bound memory,
         ``features`` and ``slices`` hold only the chosen candidate (row 0).
         """
-        t0 = time.perf_counter()
-        hm, unknown = self.heightmap(depth)
-        t_hm = time.perf_counter() - t0
-        plan = self.plan_heightmap(hm, unknown, model, rng, all_handles=all_handles)
+        with self._threads():
+            t0 = time.perf_counter()
+            hm, unknown = self.heightmap(depth)
+            t_hm = time.perf_counter() - t0
+            plan = self.plan_heightmap(hm, unknown, model, rng, all_handles=all_handles)
         plan.timings = {"heightmap": t_hm, **plan.timings, "total": time.perf_counter() - t0}
         return plan
+
+    @contextlib.contextmanager
+    def _threads(self):
+        """numba's threads for this thread's parallel kernels set to ``threads``."""
+        import numba
+
+        prev = numba.get_num_threads()
+        numba.set_num_threads(self.threads)
+        try:
+            yield
+        finally:
+            numba.set_num_threads(prev)
 
     def plan_heightmap(self, hm, unknown, model=None, rng: np.random.Generator | None = None,
                        *, all_handles: bool = False) -> Plan:
         """Like ``plan`` from a heightmap (ny, nx) m and its unknown mask (or None)."""
+        with self._threads():
+            return self._plan_heightmap(hm, unknown, model, rng, all_handles)
+
+    def _plan_heightmap(self, hm, unknown, model, rng, all_handles: bool) -> Plan:
         from zenpickd.perception.denoise import median3
         from zenpickd.perception.handles import (
             expand_extra_openings,

@@ -24,10 +24,12 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from zenpickd.perception.parallel import section
+
 __all__ = ["CompiledForest", "compiled"]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _walk(x, roots, depth, kids, feature, threshold, value, out,
           block):  # pragma: no cover - compiled
     """out[i] = mean over trees of value[leaf of row i]; x (N, F) float32.
@@ -36,14 +38,15 @@ def _walk(x, roots, depth, kids, feature, threshold, value, out,
     level at a time, every row to kids[node, x > threshold] (a leaf is its
     own child, with threshold +inf), for the tree's depth; the rows' walks
     are independent, so their loads overlap instead of waiting on each other.
-    No NaN in x (the caller checks).
+    No NaN in x (the caller checks). Blocks are shared among numba's threads.
     """
     n = x.shape[0]
-    for i in range(n):
-        out[i] = 0.0
-    nodes = np.empty(block, np.int32)
-    for b0 in range(0, n, block):
+    for bi in numba.prange((n + block - 1) // block):
+        b0 = bi * block
         m = min(block, n - b0)
+        nodes = np.empty(block, np.int32)
+        for g in range(m):
+            out[b0 + g] = 0.0
         for t in range(roots.size):
             for g in range(m):
                 nodes[g] = roots[t]
@@ -54,9 +57,8 @@ def _walk(x, roots, depth, kids, feature, threshold, value, out,
                     nodes[g] = kids[nd, 1 if v > threshold[nd] else 0]
             for g in range(m):
                 out[b0 + g] += value[nodes[g]]
-    inv = roots.size
-    for i in range(n):
-        out[i] /= inv
+        for g in range(m):
+            out[b0 + g] /= roots.size
 
 
 @numba.njit(cache=True, nogil=True)
@@ -133,8 +135,9 @@ class CompiledForest:
             return np.asarray(self.estimator.predict_proba(x)[:, self.column], np.float64)
         out = np.empty(x.shape[0])
         if x.shape[0]:
-            _walk(x, self.roots, self.depth, self.kids, self.feature, self.threshold,
-                  self.value, out, BLOCK)
+            with section():
+                _walk(x, self.roots, self.depth, self.kids, self.feature, self.threshold,
+                      self.value, out, BLOCK)
         return out
 
 

@@ -24,6 +24,8 @@ from functools import lru_cache
 import numba
 import numpy as np
 
+from zenpickd.perception.parallel import section
+
 __all__ = ["forward_batch"]
 
 
@@ -477,13 +479,14 @@ def _band_magnitudes(b, m, h2, w2, k_minus, k_plus, out, c0, off):  # pragma: no
                 out[c0 + n, base + k_plus] = np.sqrt(re * re + im * im)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _magnitudes_kernel(x, nlevels, bp, rbeg, rn, rptr, ridx, rval, cbeg, cn, cptr, cidx,
                        cval, offsets, out, chunk):  # pragma: no cover - compiled
     """out[n] = the DTCWT magnitudes and lowpass of image x[n] (see
     forward_magnitudes). Chunks of ``chunk`` images are laid out (H, W, n),
     images innermost, so every filter tap is one long vector update; the
-    arithmetic is float32 (twice the lanes of float64)."""
+    arithmetic is float32 (twice the lanes of float64). Chunks are shared
+    among numba's threads."""
     N, H, W = x.shape
     wmax = 1
     hmax = 1
@@ -491,16 +494,17 @@ def _magnitudes_kernel(x, nlevels, bp, rbeg, rn, rptr, ridx, rval, cbeg, cn, cpt
         wmax = max(wmax, cn[q])
     for q in range(rn.size):
         hmax = max(hmax, rn[q])
-    xb = np.empty((H, W, chunk), np.float32)
-    t1 = np.empty((H, wmax, chunk), np.float32)
-    t2 = np.empty((H, wmax, chunk), np.float32)
-    t3 = np.empty((H, wmax, chunk), np.float32)
-    b1 = np.empty((hmax, wmax, chunk), np.float32)
-    b2 = np.empty((hmax, wmax, chunk), np.float32)
-    b3 = np.empty((hmax, wmax, chunk), np.float32)
     lowq = 3 * nlevels
-    for c0 in range(0, N, chunk):
+    for ci in numba.prange((N + chunk - 1) // chunk):
+        c0 = ci * chunk
         m = min(chunk, N - c0)
+        xb = np.empty((H, W, chunk), np.float32)
+        t1 = np.empty((H, wmax, chunk), np.float32)
+        t2 = np.empty((H, wmax, chunk), np.float32)
+        t3 = np.empty((H, wmax, chunk), np.float32)
+        b1 = np.empty((hmax, wmax, chunk), np.float32)
+        b2 = np.empty((hmax, wmax, chunk), np.float32)
+        b3 = np.empty((hmax, wmax, chunk), np.float32)
         for n in range(m):
             for i in range(H):
                 for j in range(W):
@@ -564,7 +568,8 @@ def forward_magnitudes(
     elif out.shape != (x.shape[0], sp.length):
         raise ValueError(f"out must be {(x.shape[0], sp.length)}, got {out.shape}")
     if x.shape[0]:
-        _magnitudes_kernel(x, sp.nlevels, sp.bp, sp.rbeg, sp.rn, sp.rptr, sp.ridx, sp.rval,
-                           sp.cbeg, sp.cn, sp.cptr, sp.cidx, sp.cval, sp.offsets, out,
-                           MAG_CHUNK)
+        with section():
+            _magnitudes_kernel(x, sp.nlevels, sp.bp, sp.rbeg, sp.rn, sp.rptr, sp.ridx,
+                               sp.rval, sp.cbeg, sp.cn, sp.cptr, sp.cidx, sp.cval, sp.offsets,
+                               out, MAG_CHUNK)
     return out

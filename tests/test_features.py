@@ -232,3 +232,39 @@ def test_every_layout_option_changes_the_schema_version_or_is_refused():
     assert schema_version(dataclasses.replace(base, finger_thickness=0.03)) == 1
     lengths = {v: feature_length(schema_config(v)) for v in SCHEMAS}
     assert lengths == {1: 1353, 2: 1953}
+
+
+def test_candidates_sharing_a_strip_with_other_heights_keep_their_own_slices():
+    """Distinct slices are transformed once: candidates on one strip (same
+    centre and angle) with other heights or finger offsets must not share."""
+    hm, unk = random_scene(9)
+    h = handles([0.7] * 4 + [0.9], [0.5] * 4 + [0.4], [1.0] * 4 + [2.0],
+                [0.10, 0.10, 0.14, 0.10, 0.1], [0.0, 0.02, 0.0, 0.0, 0.0],
+                [0.05, 0.05, 0.08, 0.02, 0.0])
+    cfg = FeatureConfig()
+    fast, _ = compute_features(hm, unk, GRID, h, cfg)
+    s, _ = extract_slices(hm, unk, GRID, h, cfg)
+    np.testing.assert_allclose(fast, featurize(s, h, cfg), atol=1e-5)
+    # the centre slice: shared by the two extra openings of handle 0, not by the others
+    per = (fast.shape[1] - 3) // 3
+    np.testing.assert_array_equal(fast[0, per:2 * per], fast[1, per:2 * per])
+    assert not np.allclose(fast[0, per:2 * per], fast[3, per:2 * per])     # another z
+
+
+def test_features_do_not_depend_on_the_thread_count():
+    import numba
+
+    hm, unk = random_scene(10)
+    rng = np.random.default_rng(11)
+    h = handles(rng.uniform(0, 1.5, 300), rng.uniform(0, 1, 300), rng.uniform(0, np.pi, 300),
+                rng.uniform(0.02, 0.25, 300), rng.choice([0, 0.02, 0.04], 300),
+                rng.uniform(0, 0.2, 300))
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one, _ = compute_features(hm, unk, GRID, h, FeatureConfig(use_unknown=True))
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many, _ = compute_features(hm, unk, GRID, h, FeatureConfig(use_unknown=True))
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one, many)

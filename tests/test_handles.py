@@ -265,3 +265,159 @@ def test_sampling_caps_shadow_cliff_weights():
     assert np.count_nonzero(capped.x < 10) <= 6
     assert np.count_nonzero(plain.x < 10) >= 7
     assert capped.weight.max() == pytest.approx(1.2)   # handles keep their weights
+
+
+# --- the compiled search against a plain per-angle reference ---------------
+
+
+def reference_find_handles(hm, grid, gripper, n_angles, unknown, min_rise, min_weight):
+    """The documented search, written plainly: per angle, the nearest-cell
+    rotated grid (off-map cells at OFF_MAP), a scipy max filter with the
+    finger footprint, the brute-force-tested line search on every row, the
+    span / off-map / rise / weight filters, then the unknown filter.
+    Returns sorted rows (angle index, x, y, z, opening, weight)."""
+    import math
+
+    from scipy import ndimage
+
+    from zenpickd.perception.handles import OFF_MAP, HandleFinder
+
+    hf = HandleFinder(grid, gripper, n_angles)         # for rotated_to_gantry only
+    flat = np.append(np.nan_to_num(np.asarray(hm, np.float32).ravel(), nan=OFF_MAP), OFF_MAP)
+    T, Wc = gripper.thickness_cells, gripper.width_cells
+    rows = []
+    for a, theta in enumerate(hf.angles):
+        c, s = math.cos(theta), math.sin(theta)
+        S = math.ceil(grid.nx * abs(c) + grid.ny * abs(s) - 1e-9)
+        R = math.ceil(grid.nx * abs(s) + grid.ny * abs(c) - 1e-9)
+        x, y = hf.rotated_to_gantry(theta, *np.meshgrid(np.arange(R), np.arange(S),
+                                                        indexing="ij"), R, S)
+        i, j = grid.to_cell(x, y)
+        i, j = np.rint(i).astype(np.int64), np.rint(j).astype(np.int64)
+        inside = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
+        img = flat[np.where(inside, i * grid.nx + j, grid.ny * grid.nx)]
+        line = ndimage.maximum_filter(img, size=(Wc, T), mode="constant", cval=OFF_MAP)
+        for r in range(R):
+            h = line[r]
+            for s0, s1 in closed_handles_on_line(h.astype(np.float64)):
+                if s1 - s0 > gripper.max_span() or np.any(h[s0:s1 + 1] >= OFF_MAP):
+                    continue
+                z = max(h[s0], h[s1])
+                if h[s0 + 1:s1].max() - z < np.float32(min_rise):
+                    continue
+                w = (h[s0 + 1] - h[s0]) + (h[s1 - 1] - h[s1])
+                if w < np.float32(min_weight):
+                    continue
+                ds = (0.5 * (s0 + s1) - 0.5 * (S - 1)) * grid.cell
+                dr = (r - 0.5 * (R - 1)) * grid.cell
+                rows.append((a, hf.centre[0] + ds * c - dr * s, hf.centre[1] + ds * s + dr * c,
+                             z, gripper.opening_of_span(s1 - s0), w))
+    out = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
+    if unknown is not None and len(out):
+        ci, cj = grid.to_cell(out[:, 1], out[:, 2])
+        ci = np.clip(np.rint(ci).astype(np.int64), 0, grid.ny - 1)
+        cj = np.clip(np.rint(cj).astype(np.int64), 0, grid.nx - 1)
+        out = out[~np.asarray(unknown)[ci, cj]]
+    return out[np.lexsort(out.T[::-1])]
+
+
+def as_rows(H: Handles, n_angles: int) -> np.ndarray:
+    a = np.rint(H.angle / (np.pi / n_angles))
+    out = np.stack([a, H.x, H.y, H.z, H.opening, H.weight], axis=1)
+    return out[np.lexsort(out.T[::-1])]
+
+
+def small_scene(seed: int, grid: Grid):
+    rng = np.random.default_rng(seed)
+    hm = true_heightmap(random_pile(rng, int(rng.integers(1, 8)), grid, margin=0.02),
+                        grid).astype(np.float32)
+    hm += rng.normal(0, 0.003, hm.shape).astype(np.float32)
+    if rng.random() < 0.5:
+        hm[rng.integers(0, grid.ny), :] = np.nan              # a line of NaN cells
+    unknown = rng.random(grid.shape) < 0.05 if rng.random() < 0.5 else None
+    return hm, unknown
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n_angles=st.sampled_from([1, 2, 3, 5, 16]),
+       nx=st.integers(20, 90), ny=st.integers(20, 70),
+       min_rise=st.sampled_from([0.0, 0.004, 0.01]),
+       min_weight=st.sampled_from([0.0, 0.003]))
+def test_search_equals_the_plain_reference(seed, n_angles, nx, ny, min_rise, min_weight):
+    """The compiled search (valid cells only, van Herk across, runs of equal
+    heights, branch-free emission, angles in parallel) finds exactly what the
+    plain definition finds: the same handles, bit for bit."""
+    grid = Grid(nx=nx, ny=ny)
+    hm, unknown = small_scene(seed, grid)
+    got = find_handles(hm, grid, GRIPPER, n_angles=n_angles, unknown=unknown,
+                       min_rise=min_rise, min_weight=min_weight)
+    want = reference_find_handles(hm, grid, GRIPPER, n_angles, unknown, min_rise, min_weight)
+    np.testing.assert_array_equal(as_rows(got, n_angles), want)
+
+
+def test_search_on_the_full_grid_equals_the_reference_and_any_thread_count():
+    import numba
+
+    hm = true_heightmap(random_pile(np.random.default_rng(4), 25, GRID), GRID)
+    hm = (hm + np.random.default_rng(5).normal(0, 0.002, hm.shape)).astype(np.float32)
+    want = reference_find_handles(hm, GRID, GRIPPER, 16, None, 0.01, 0.0)
+    assert len(want) > 1000
+    before = numba.get_num_threads()
+    try:
+        for threads in range(1, numba.config.NUMBA_NUM_THREADS + 1):
+            numba.set_num_threads(threads)
+            got = find_handles(hm, GRID, GRIPPER, min_rise=0.01)
+            np.testing.assert_array_equal(as_rows(got, 16), want)
+    finally:
+        numba.set_num_threads(before)
+
+
+def test_a_barrier_cell_splits_the_line():
+    from zenpickd.perception.handles import OFF_MAP
+
+    h = np.array([0, 2, 0, 1, 3, float(OFF_MAP), 0, 5, 1, 0, 2, 0], float)
+    want = np.concatenate([brute_force(h[:5]), brute_force(h[6:]) + 6])
+    want = want[np.lexsort(want.T[::-1])]
+    np.testing.assert_array_equal(closed_handles_on_line(h), want)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), min_rise=st.sampled_from([0.0, 0.01]))
+def test_compiled_row_merge_equals_the_sorted_reference(seed, min_rise):
+    from zenpickd.perception.handles import _finder, _merge_runs_nb, merge_row_runs
+
+    grid = Grid(nx=80, ny=60)
+    hm, _ = small_scene(seed, grid)
+    f = _finder(grid, GRIPPER, 4)
+    c = f.search(hm, None, min_rise=min_rise)
+    for dz in (0.0, 0.002, 0.005):
+        np.testing.assert_array_equal(
+            _merge_runs_nb(c["ang"], c["row"], c["s0"], c["s1"], c["z"], f._cols,
+                           GRIPPER.max_span(), dz),
+            merge_row_runs(c["ang"], c["row"], c["s0"], c["s1"], c["z"], dz))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), tol=st.sampled_from([0.0, 0.003]))
+def test_compiled_extras_equal_the_vectorised_rule(seed, tol):
+    """allowed_extras (one compiled pass) equals allowed_extra_mask on
+    line_profiles for every handle, also beside the map's edges."""
+    from zenpickd.gripper import GripperModel
+    from zenpickd.perception.handles import allowed_extras
+
+    rng = np.random.default_rng(seed)
+    hm = true_heightmap(random_pile(rng, 20, GRID, margin=0.0), GRID)
+    H = sample_handles(find_handles(hm, GRID, GRIPPER, min_rise=0.0), 150, rng)
+    for gm in (GRIPPER, GripperModel(extra_openings=(0.0, 0.01, 0.05, 0.12))):
+        margin = int(np.ceil(max(gm.extra_openings) / (2 * GRID.cell))) + 1
+        prof, s0, s1 = line_profiles(H, hm, GRID, gm, margin=margin)
+        np.testing.assert_array_equal(allowed_extras(H, hm, GRID, gm, tol=tol),
+                                      gm.allowed_extra_mask(prof, s0, s1, H.z, tol=tol))
+
+
+def test_with_top_reports_the_interior_maximum():
+    box = Box(0.75, 0.50, lx=0.10, ly=0.20, h=0.10)
+    hm = true_heightmap([box], GRID).astype(np.float32)
+    H, top = find_handles(hm, GRID, GRIPPER, n_angles=4, with_top=True)
+    assert len(top) == len(H) > 0
+    np.testing.assert_allclose(top, 0.10, atol=1e-6)       # the box top between the fingers

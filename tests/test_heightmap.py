@@ -105,3 +105,75 @@ def test_bad_inputs_name_what_was_expected():
         PROJ(np.zeros((10, 10), np.float32))
     with pytest.raises(ValueError, match="uint16 millimetres"):
         PROJ(np.zeros(CAM.shape, np.int32))
+
+
+def reference_projection(depth, calib, grid, max_height=0.6):
+    """Every valid pixel through calib.apply; per cell the highest z (capped)
+    and the count: what the compiled pass must give."""
+    v, u = np.nonzero(depth > 0)
+    pts = calib.apply(np.column_stack([u, v, depth[v, u]]).astype(np.float64))
+    j = np.floor((pts[:, 0] - grid.x0) / grid.cell).astype(np.int64)
+    i = np.floor((pts[:, 1] - grid.y0) / grid.cell).astype(np.int64)
+    ok = (pts[:, 0] >= grid.x0) & (pts[:, 1] >= grid.y0) & (i < grid.ny) & (j < grid.nx)
+    top = np.full(grid.shape, -np.inf)
+    np.maximum.at(top, (i[ok], j[ok]), np.minimum(pts[ok, 2], max_height))
+    count = np.zeros(grid.shape, np.int64)
+    np.add.at(count, (i[ok], j[ok]), 1)
+    return top, count
+
+
+def test_projected_cells_match_a_plain_reference_on_any_thread_count():
+    """The pixel pass (per-pixel sums instead of a table, bands of rows per
+    thread, merged per cell) keeps for every cell with points the highest
+    observed height: within float rounding of calib.apply, 1e-9 m."""
+    import numba
+
+    from zenpickd.perception.heightmap import _project_points
+
+    depth = render_boxes([BOX, Box(0.4, 0.3, 0.1, 0.3, 0.2, yaw=0.4)], CAM,
+                         noise_rng=np.random.default_rng(6))
+    want_top, want_count = reference_projection(depth, CALIB, GRID)
+    seen = want_count > 0
+    before = numba.get_num_threads()
+    results = []
+    try:
+        for parts in (1, 2, 3):
+            numba.set_num_threads(min(parts, numba.config.NUMBA_NUM_THREADS))
+            top = np.zeros(GRID.shape, np.float32)
+            count = np.zeros(GRID.shape, np.int32)
+            tops = np.zeros((parts, *GRID.shape), np.float32)
+            counts = np.zeros((parts, *GRID.shape), np.int32)
+            _project_points(depth.astype(np.float32), PROJ._m, GRID.x0, GRID.y0, GRID.cell,
+                            GRID.ny, GRID.nx, 0.6, tops, counts, top, count)
+            # cells a pixel lands on exactly at a cell boundary may differ by one count
+            assert np.mean(count != want_count) < 1e-3
+            agree = seen & (count == want_count)
+            np.testing.assert_allclose(top[agree], want_top[agree], atol=1e-6)
+            results.append((top, count))
+            hm, unknown = PROJ(depth)
+            results.append((hm, unknown))
+    finally:
+        numba.set_num_threads(before)
+    for a, b in zip(results[::2], results[2::2]):         # bands do not change the result
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    for a, b in zip(results[1::2], results[3::2]):         # nor the heightmap
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_unsampled_cells_are_filled_the_same_on_any_thread_count():
+    import numba
+
+    depth = render_boxes([BOX], CAM, noise_rng=np.random.default_rng(8))
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = PROJ(depth)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many = PROJ(depth)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one[0], many[0])
+    np.testing.assert_array_equal(one[1], many[1])
+    assert one[1].sum() > 200                               # the box's shadow is in the test

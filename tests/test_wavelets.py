@@ -111,3 +111,53 @@ def test_one_image_is_a_batch_of_one():
 def test_bad_input_is_refused_with_a_clear_message(args, match):
     with pytest.raises(ValueError, match=match):
         forward_batch(*args)
+
+
+def reference_magnitudes(images, nlevels, biort, qshift):
+    lo, hi = forward_batch(images, nlevels=nlevels, biort=biort, qshift=qshift)
+    n = images.shape[0]
+    return np.concatenate([np.abs(h).reshape(n, -1) for h in hi] + [lo.reshape(n, -1)], axis=1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    h=st.integers(1, 45),
+    w=st.integers(1, 45),
+    n=st.integers(1, 300),
+    nlevels=st.integers(0, 4),
+    pair=st.sampled_from(PAIRS),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_magnitudes_equal_those_of_the_batched_transform(h, w, n, nlevels, pair, seed):
+    """forward_magnitudes (sparse operators, float32, images innermost) gives the
+    features' layout of forward_batch's magnitudes and lowpass, to float32
+    rounding of the images' scale."""
+    from zenpickd.perception.wavelets import forward_magnitudes
+
+    images = np.random.default_rng(seed).normal(scale=0.3, size=(n, h, w))
+    want = reference_magnitudes(images, nlevels, *pair)
+    got = forward_magnitudes(images, nlevels, *pair)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * (1 + np.abs(want).max()))
+
+
+def test_magnitudes_chunks_and_threads_do_not_change_the_result(monkeypatch):
+    import numba
+
+    from zenpickd.perception.wavelets import forward_magnitudes
+
+    images = np.random.default_rng(5).normal(size=(301, 20, 10))
+    whole = forward_magnitudes(images)
+    monkeypatch.setattr(wavelets, "MAG_CHUNK", 7)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        np.testing.assert_array_equal(forward_magnitudes(images), whole)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        np.testing.assert_array_equal(forward_magnitudes(images), whole)
+    finally:
+        numba.set_num_threads(before)
+    out = np.empty(whole.shape, np.float32)
+    assert forward_magnitudes(images, out=out) is out
+    with pytest.raises(ValueError, match="out must be"):
+        forward_magnitudes(images, out=np.empty((3, 3)))

@@ -164,6 +164,12 @@ class PickingConfig(_Strict):
     seed: int = 0
     use_unknown: bool = False
     """Add the unknown-mask slices as features (the paper's shadow fix)."""
+    cascade: bool = False
+    """With a model, score every closed handle through the cascade: a cheap
+    score on all, full features and the model for the best cascade_top and
+    50 more drawn by weight (docs/perception.md, "The cascade")."""
+    cascade_top: int = Field(default=200, ge=1, le=5000)
+    """Handles the cascade scores in full, best by the cheap score."""
 
 
 class FramesConfig(_Strict):

@@ -311,6 +311,50 @@ def merge_row_runs(ang, row, s0, s1, z, dz: float) -> np.ndarray:
     return np.sort(order[(start + end - 1) // 2])
 
 
+@numba.njit(cache=True, nogil=True)
+def _merge_runs_nb(ang, row, s0, s1, z, n_cols, max_span, dz):  # pragma: no cover
+    """``merge_row_runs`` for handles in the search's order (by angle, then
+    row): a table per angle keyed by (s0, s1 - s0) follows each open run, so
+    no sort is needed. Returns the kept indices, ascending."""
+    n = ang.size
+    run = np.empty(n, np.int64)        # run of each handle
+    ordinal = np.empty(n, np.int64)    # its place in the run
+    length = np.zeros(n, np.int64)     # per run
+    n_runs = 0
+    s_max = 1
+    for a in range(n_cols.size):
+        s_max = max(s_max, n_cols[a])
+    width = max_span + 1
+    last_row = np.empty(s_max * width, np.int64)
+    last_z = np.empty(s_max * width, np.float64)
+    last_run = np.empty(s_max * width, np.int64)
+    cur = -1
+    for h in range(n):
+        if ang[h] != cur:
+            cur = ang[h]
+            last_row[:] = -2
+        key = s0[h] * width + (s1[h] - s0[h])
+        zz = np.float64(z[h])
+        if last_row[key] == row[h] - 1 and abs(zz - last_z[key]) <= dz:
+            r = last_run[key]
+        else:
+            r = n_runs
+            n_runs += 1
+            last_run[key] = r
+        ordinal[h] = length[r]
+        length[r] += 1
+        run[h] = r
+        last_row[key] = row[h]
+        last_z[key] = zz
+    keep = np.empty(n_runs, np.int64)
+    k = 0
+    for h in range(n):
+        if ordinal[h] == (length[run[h]] - 1) // 2:
+            keep[k] = h
+            k += 1
+    return keep[:k]
+
+
 def centred_on(mask, grid: Grid, x, y) -> np.ndarray:
     """mask (ny, nx) bool at the nearest cell of each point (x, y) (N,) m,
     clipped to the grid: (N,) bool."""
@@ -452,19 +496,21 @@ class HandleFinder:
 
     def __call__(self, hm, unknown=None, *, min_weight: float = 0.0,
                  min_rise: float = 0.0, merge_rows: bool = False,
-                 merge_dz: float = 0.005) -> Handles:
+                 merge_dz: float = 0.005, with_top: bool = False):
         """Closed handles of hm (ny, nx) m; see ``find_handles``."""
         # merging sees every handle; those centred on unknown cells go after it
         c = self.search(hm, None if merge_rows else unknown, min_weight=min_weight,
                         min_rise=min_rise)
         if merge_rows and c["x"].size:
-            keep = merge_row_runs(c["ang"], c["row"], c["s0"], c["s1"], c["z"], merge_dz)
+            keep = _merge_runs_nb(c["ang"], c["row"], c["s0"], c["s1"], c["z"], self._cols,
+                                  self.gripper.max_span(), float(merge_dz))
             if unknown is not None:
                 keep = keep[~centred_on(unknown, self.grid, c["x"][keep], c["y"][keep])]
             c = {k: v[keep] for k, v in c.items()}
         n = c["x"].size
-        return Handles(x=c["x"], y=c["y"], z=c["z"], angle=self.angles[c["ang"]],
-                       opening=c["opening"], extra=np.zeros(n), weight=c["weight"])
+        out = Handles(x=c["x"], y=c["y"], z=c["z"], angle=self.angles[c["ang"]],
+                      opening=c["opening"], extra=np.zeros(n), weight=c["weight"])
+        return (out, c["top"].astype(np.float64)) if with_top else out
 
 
 @lru_cache(maxsize=8)
@@ -481,7 +527,7 @@ rise <= ~10 mm (99.9 % under 8.5 mm); see docs/perception-geometry.md."""
 def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
                  unknown=None, min_weight: float = 0.0,
                  min_rise: float = MIN_RISE, merge_rows: bool = False,
-                 merge_dz: float = 0.005) -> Handles:
+                 merge_dz: float = 0.005, with_top: bool = False):
     """Closed handles of heightmap ``hm`` (ny, nx) m over ``n_angles`` angles.
 
     Per handle: x, y = midpoint of the contacts (gantry m); z = max(h[s0],
@@ -502,14 +548,15 @@ def find_handles(hm, grid: Grid, gripper: GripperModel, *, n_angles: int = 16,
     angle with the same contacts on neighbouring lines whose heights differ
     by <= ``merge_dz`` m from line to line (``merge_row_runs``): the same
     grasp shifted sideways 5 mm at a time. The finder's resampling tables
-    are cached per (grid, gripper, n_angles).
+    are cached per (grid, gripper, n_angles). ``with_top``: return (handles,
+    top (N,) m), top the highest max-filtered height between the contacts.
     """
     if not min_rise >= 0 or not min_weight >= 0:
         raise ValueError(f"min_rise and min_weight must be >= 0 m, got {min_rise}, "
                          f"{min_weight}")
     return _finder(grid, gripper, n_angles)(hm, unknown, min_weight=min_weight,
                                             min_rise=min_rise, merge_rows=merge_rows,
-                                            merge_dz=merge_dz)
+                                            merge_dz=merge_dz, with_top=with_top)
 
 
 WEIGHT_CAP = 0.10
@@ -529,17 +576,22 @@ def sample_handles(handles: Handles, n: int = 200,
     used for drawing is ``min(weight, weight_cap)`` (None: uncapped); the
     handles keep their own weights.
     """
+    return handles.take(sample_index(handles.weight, n, rng, weight_cap=weight_cap))
+
+
+def sample_index(weight, n: int, rng: np.random.Generator | None, *,
+                 weight_cap: float | None = WEIGHT_CAP) -> np.ndarray:
+    """The sorted indices (<= n,) ``sample_handles`` draws from weights (N,)."""
     if rng is None:
         raise ValueError("sample_handles needs a seeded numpy Generator (rng=...)")
-    w = np.asarray(handles.weight, dtype=np.float64)
+    w = np.asarray(weight, dtype=np.float64)
     if weight_cap is not None:
         w = np.minimum(w, weight_cap)
     pos = np.flatnonzero(w > 0)
     if pos.size <= n:
-        return handles.take(pos)
+        return pos
     keys = np.log(rng.random(pos.size)) / w[pos]
-    pick = pos[np.argpartition(keys, pos.size - n)[pos.size - n:]]
-    return handles.take(np.sort(pick))
+    return np.sort(pos[np.argpartition(keys, pos.size - n)[pos.size - n:]])
 
 
 def line_profiles(handles: Handles, hm, grid: Grid, gripper: GripperModel, margin: int):
@@ -662,17 +714,19 @@ def allowed_extras(handles: Handles, hm, grid: Grid, gripper: GripperModel, *,
 
 
 def expand_extra_openings(handles: Handles, hm, grid: Grid, gripper: GripperModel,
-                          *, tol: float = 0.0) -> Handles:
+                          *, tol: float = 0.0, return_index: bool = False):
     """Each handle repeated once per extra opening it allows (extra set to it).
 
     Uses the rule of GripperModel.allowed_extra_openings on the handle's
     max-filtered line profile (``allowed_extras``); e = 0 is kept whenever
-    the opening fits max_opening.
+    the opening fits max_opening. ``return_index``: also return each
+    candidate's handle (index into ``handles``).
     """
     if len(handles) == 0:
-        return handles
+        return (handles, np.zeros(0, np.int64)) if return_index else handles
     ok = allowed_extras(handles, hm, grid, gripper, tol=tol)
     idx, q = np.nonzero(ok)
-    out = handles.take(np.asarray(idx, dtype=np.int64))
+    idx = np.asarray(idx, dtype=np.int64)
+    out = handles.take(idx)
     out.extra = np.asarray(gripper.extra_openings, dtype=np.float64)[q]
-    return out
+    return (out, idx) if return_index else out

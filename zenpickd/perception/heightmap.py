@@ -42,7 +42,7 @@ def _project_rows(depth, v0, v1, m, x0, y0, cell, ny, nx, max_height, top,
     """Every valid pixel (u, v, d) of image rows [v0, v1) to the gantry,
     M [u v 1/d 1]; its cell keeps the highest z. M's terms in u and v are
     summed per pixel (cheaper than reading a cached per-pixel table)."""
-    h, w = depth.shape
+    w = depth.shape[1]
     inv_cell = 1.0 / cell
     for v in range(v0, v1):
         r0 = m[0, 1] * v + m[0, 3]

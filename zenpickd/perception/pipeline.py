@@ -38,7 +38,9 @@ class Plan:
     features (N, F) float32; scores (N,) or None without a model; choice;
     chosen: the chosen candidate as a dict (None if nothing); timings:
     seconds per stage (heightmap, handles, sample, features, score, choose,
-    total).
+    total; with the cascade also cheap and distill); cheap_scores: with the
+    cascade, the cheap score of every closed handle (None before the
+    distiller's first fit and without the cascade).
     """
 
     heightmap: np.ndarray
@@ -51,6 +53,7 @@ class Plan:
     choice: Choice
     chosen: dict | None
     timings: dict[str, float] = field(default_factory=dict)
+    cheap_scores: np.ndarray | None = None
 
 
 def score_candidates(model, features: np.ndarray) -> np.ndarray:
@@ -96,14 +99,20 @@ class Planner:
     (features still see the heightmap itself); min_rise, min_weight: the
     handle filter of ``find_handles`` (m); threads: numba threads the
     compiled stages share within one plan (None: numba's default, one per
-    core; 1: all on the calling thread).
+    core; 1: all on the calling thread); cascade: with a model, score every
+    closed handle through the cascade (``zenpickd.perception.cascade``):
+    the cheap score on all, full features and the model for the best
+    ``cascade_top`` and ``cascade_explore`` more drawn by weight. A planner
+    keeps the cascade's distiller between plans: use one from one thread.
     """
 
     def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
                  n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
                  p_low: float = 0.05, low_rel: float = 0.0, denoise: bool = True,
                  min_rise: float | None = None, min_weight: float = 0.0,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, cascade: bool = False, cascade_top: int = 200,
+                 cascade_explore: int = 50) -> None:
+        from zenpickd.perception.cascade import Distiller
         from zenpickd.perception.handles import MIN_RISE
 
         if not isinstance(grid, Grid):
@@ -128,6 +137,12 @@ class Planner:
             raise ValueError(f"threads must be in [1, {numba.config.NUMBA_NUM_THREADS}], "
                              f"got {threads}")
         self.threads = numba.config.NUMBA_NUM_THREADS if threads is None else int(threads)
+        if cascade_top < 1 or cascade_explore < 0:
+            raise ValueError(f"cascade_top must be >= 1 and cascade_explore >= 0, got "
+                             f"{cascade_top}, {cascade_explore}")
+        self.cascade = bool(cascade)
+        self.cascade_top, self.cascade_explore = int(cascade_top), int(cascade_explore)
+        self.distiller = Distiller()
         self._projector = None
 
     @property
@@ -151,14 +166,13 @@ class Planner:
         return max(self.low, self.low_rel * float(getattr(model, "base_rate", 0.0) or 0.0))
 
     def plan(self, depth, model=None, rng: np.random.Generator | None = None, *,
-             all_handles: bool = False) -> Plan:
+             all_handles: bool | None = None) -> Plan:
         """Decide on one depth frame (H, W) (metres, or uint16 mm; 0 = invalid).
 
         model: None (stage 1 only: a random sampled handle) or a classifier
         (see ``score_candidates``); rng: a seeded Generator (sampling, choice);
-        all_handles: score every closed handle (with its extra openings)
-        instead of the weighted sample of n_sample; then, to bound memory,
-        ``features`` and ``slices`` hold only the chosen candidate (row 0).
+        all_handles: score every closed handle through the cascade (None:
+        the planner's ``cascade``; it needs a model, stage 1 samples).
         """
         with self._threads():
             t0 = time.perf_counter()
@@ -181,7 +195,7 @@ class Planner:
             numba.set_num_threads(prev)
 
     def plan_heightmap(self, hm, unknown, model=None, rng: np.random.Generator | None = None,
-                       *, all_handles: bool = False) -> Plan:
+                       *, all_handles: bool | None = None) -> Plan:
         """Like ``plan`` from a heightmap (ny, nx) m and its unknown mask (or None)."""
         with self._threads():
             return self._plan_heightmap(hm, unknown, model, rng, all_handles)
@@ -212,12 +226,12 @@ class Planner:
             t = now
 
         hs = median3(hm) if self.denoise else hm
+        if (self.cascade if all_handles is None else all_handles) and model is not None:
+            return self._plan_cascade(hm, hs, unknown, model, rng, timings, lap, t_start)
         found = find_handles(hs, self.grid, self.gripper, n_angles=self.n_angles,
                              unknown=unknown, min_rise=self.min_rise,
-                             min_weight=self.min_weight, merge_rows=all_handles)
+                             min_weight=self.min_weight)
         lap("handles")
-        if all_handles:
-            return self._plan_all(hm, hs, unknown, found, model, rng, timings, t_start)
         base = sample_handles(found, self.n_sample, rng)
         cands = expand_extra_openings(base, hs, self.grid, self.gripper)
         lap("sample")
@@ -231,45 +245,48 @@ class Planner:
         timings["total"] = time.perf_counter() - t_start
         return Plan(hm, unknown, found, cands, slices, feats, scores, choice, chosen, timings)
 
-    #: Candidates featurized at a time when scoring every closed handle.
-    ALL_CHUNK = 2048
+    def _plan_cascade(self, hm, hs, unknown, model, rng, timings, lap, t_start) -> Plan:
+        """Every closed handle through the cascade (``zenpickd.perception.cascade``)."""
+        from zenpickd.perception.cascade import cheap_features
+        from zenpickd.perception.handles import (
+            expand_extra_openings,
+            find_handles,
+            sample_index,
+        )
 
-    def _plan_all(self, hm, hs, unknown, found: Handles, model, rng, timings,
-                  t_start) -> Plan:
-        """Every closed handle with its extra openings, in chunks of ALL_CHUNK.
-
-        To bound memory only the scores of all candidates are kept; the
-        Plan's features and slices hold the chosen candidate alone (row 0).
-        """
-        from zenpickd.perception.handles import expand_extra_openings
-
-        t = time.perf_counter()
-        parts, scores = [], []
-        t_feat = t_score = 0.0
-        step = max(1, self.ALL_CHUNK // max(1, len(self.gripper.extra_openings)))
-        for i0 in range(0, len(found), step):
-            c = expand_extra_openings(found.take(np.arange(i0, min(len(found), i0 + step))),
-                                      hs, self.grid, self.gripper)
-            parts.append(c)
-            a = time.perf_counter()
-            f, _ = compute_features(hm, unknown, self.grid, c, self.feature_cfg)
-            b = time.perf_counter()
-            if model is not None:
-                scores.append(score_candidates(model, f))
-            t_feat += b - a
-            t_score += time.perf_counter() - b
-        cands = Handles.concat(parts)
-        all_scores = None if model is None else (np.concatenate(scores) if scores
-                                                 else np.zeros(0))
-        timings["features"], timings["score"] = t_feat, t_score
-        timings["sample"] = time.perf_counter() - t - t_feat - t_score
-        t = time.perf_counter()
-        choice = choose(all_scores, rng, n=len(cands), low=self.low_for(model),
-                        p_low=self.p_low)
-        pick = cands.take(np.arange(len(cands)) == choice.index)
-        feats, slices = compute_features(hm, unknown, self.grid, pick, self.feature_cfg)
+        found, top = find_handles(hs, self.grid, self.gripper, n_angles=self.n_angles,
+                                  unknown=unknown, min_rise=self.min_rise,
+                                  min_weight=self.min_weight, merge_rows=True, with_top=True)
+        lap("handles")
+        thickness = self.gripper.thickness_cells * self.gripper.cell
+        cheap = cheap_features(hm, unknown, self.grid, thickness, found, top)
+        d, cheap_scores = self.distiller, None
+        if d.ready(model) and len(found):
+            cheap_scores = d.predict(cheap)
+            k = min(self.cascade_top, len(found))
+            best = np.argpartition(-cheap_scores, k - 1)[:k]
+            rest = np.ones(len(found), bool)
+            rest[best] = False
+            rest = np.flatnonzero(rest)
+            drawn = rest[sample_index(found.weight[rest], self.cascade_explore, rng)]
+            pick = np.sort(np.concatenate([best, drawn]))
+        else:                   # nothing fitted for this model yet: the usual sample
+            pick = sample_index(found.weight, self.n_sample, rng)
+        lap("cheap")
+        cands, handle = expand_extra_openings(found.take(pick), hs, self.grid, self.gripper,
+                                              return_index=True)
+        lap("sample")
+        feats, slices = compute_features(hm, unknown, self.grid, cands, self.feature_cfg)
+        lap("features")
+        scores = score_candidates(model, feats)
+        lap("score")
+        if len(cands):
+            d.add(model, cheap[pick], feats, handle, scores)
+            d.fit(model, lambda f: score_candidates(model, f))
+        lap("distill")
+        choice = choose(scores, rng, n=len(cands), low=self.low_for(model), p_low=self.p_low)
         chosen = None if choice.index is None else cands.row(choice.index)
-        timings["choose"] = time.perf_counter() - t
+        lap("choose")
         timings["total"] = time.perf_counter() - t_start
-        return Plan(hm, unknown, found, cands, slices, feats, all_scores, choice, chosen,
-                    timings)
+        return Plan(hm, unknown, found, cands, slices, feats, scores, choice, chosen, timings,
+                    cheap_scores)

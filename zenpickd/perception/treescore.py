@@ -94,16 +94,17 @@ class CompiledForest:
     column: int
 
     @classmethod
-    def from_estimator(cls, est, column: int) -> CompiledForest:
-        """Compile a fitted sklearn forest (or a single tree) classifier; the
-        scores are its ``predict_proba(X)[:, column]``."""
+    def from_estimator(cls, est, column: int | None) -> CompiledForest:
+        """Compile a fitted sklearn forest (or a single tree): a classifier,
+        scored by its ``predict_proba(X)[:, column]``, or with column None a
+        single-output regressor, scored by its ``predict(X)``."""
         trees = [e.tree_ for e in getattr(est, "estimators_", [est])]
         roots, depth, kids, feat, thr, val = [], [], [], [], [], []
         at = 0
         for tr in trees:
             v = np.asarray(tr.value)[:, 0, :]
-            if not np.allclose(v.sum(axis=1), 1.0):       # counts (older sklearn): shares
-                s = v.sum(axis=1, keepdims=True)
+            if column is not None and not np.allclose(v.sum(axis=1), 1.0):
+                s = v.sum(axis=1, keepdims=True)          # counts (older sklearn): shares
                 v = v / np.where(s == 0.0, 1.0, s)
             lc = np.asarray(tr.children_left, np.int64)
             rc = np.asarray(tr.children_right, np.int64)
@@ -118,13 +119,13 @@ class CompiledForest:
             t32 = np.where(t32.astype(np.float64) > t64, np.nextafter(t32, np.float32(-np.inf)),
                            t32).astype(np.float32)
             thr.append(np.where(leaf, np.float32(np.inf), t32))
-            val.append(np.ascontiguousarray(v[:, column], np.float64))
+            val.append(np.ascontiguousarray(v[:, 0 if column is None else column], np.float64))
             at += tr.node_count
         return cls(int(est.n_features_in_), np.asarray(roots, np.int32),
                    np.asarray(depth, np.int64),
                    np.ascontiguousarray(np.concatenate(kids), dtype=np.int32),
                    np.concatenate(feat).astype(np.int32), np.concatenate(thr).astype(np.float32),
-                   np.concatenate(val), est, int(column))
+                   np.concatenate(val), est, column)
 
     def scores(self, x) -> np.ndarray:
         """(N,) float64 scores of X (N, n_features) (cast to float32, as sklearn does)."""
@@ -132,6 +133,8 @@ class CompiledForest:
         if x.ndim != 2 or x.shape[1] != self.n_features:
             raise ValueError(f"X must be (N, {self.n_features}), got {x.shape}")
         if _has_nan(x):      # sklearn's own walk knows where missing values go
+            if self.column is None:
+                return np.asarray(self.estimator.predict(x), np.float64)
             return np.asarray(self.estimator.predict_proba(x)[:, self.column], np.float64)
         out = np.empty(x.shape[0])
         if x.shape[0]:

@@ -6,10 +6,11 @@ shadows) of a random pile of boxes over the 1.5 x 1.0 m working area
 feature length with a learnable synthetic label (made with the trainer's
 ``make_forest`` settings unless overridden by flags). Reports the median
 over --runs decisions of every stage, the decision scoring every closed
-handle, the batched DTCWT against one ``dtcwt`` call per image, and the
-event loop's lag while decisions run in an executor thread as in the
-daemon (a 1 ms ticker on the loop; ``loop_lag_ms_p99``: the drivers'
-heartbeats and dead-man feeds share that loop).
+handle through the cascade (after two decisions that fit its distiller),
+the batched DTCWT against one ``dtcwt`` call per image, and the event
+loop's lag while decisions run in an executor thread as in the daemon (a
+1 ms ticker on the loop; ``loop_lag_ms_p99``: the drivers' heartbeats and
+dead-man feeds share that loop).
 
 Prints a table, then ONE JSON line of figures (milliseconds unless named).
 """
@@ -36,7 +37,8 @@ from zenpickd.perception.grid import Grid  # noqa: E402
 from zenpickd.perception.pipeline import Planner  # noqa: E402
 from zenpickd.perception.wavelets import forward_batch  # noqa: E402
 
-STAGES = ("heightmap", "handles", "sample", "features", "score", "choose", "total")
+STAGES = ("heightmap", "handles", "cheap", "sample", "features", "score", "distill",
+          "choose", "total")
 
 
 def scene(seed: int, n_boxes: int, grid: Grid):
@@ -132,7 +134,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few runs, small model (for tests)")
     ap.add_argument("--runs", type=int, default=30, help="decisions per measurement (>= 20)")
-    ap.add_argument("--all-runs", type=int, default=3, help="decisions scoring every handle")
+    ap.add_argument("--all-runs", type=int, default=10,
+                    help="decisions scoring every handle (the cascade)")
     ap.add_argument("--boxes", type=int, default=25, help="objects in the pile")
     ap.add_argument("--trees", type=int, default=100, help="forest size")
     ap.add_argument("--min-leaf", type=int, default=None, help="min_samples_leaf override")
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if args.quick:
-        args.runs, args.all_runs, args.trees, args.train = 3, 0, 10, 500
+        args.runs, args.all_runs, args.trees, args.train = 3, 2, 10, 500
         args.boxes, args.dtcwt_n = 8, 100
 
     grid = Grid()
@@ -167,17 +170,24 @@ def main(argv=None) -> int:
     med = {s: 1e3 * statistics.median(v) for s, v in times.items()}
     n_handles = len(p.handles)
 
-    all_t, all_n = [], 0
+    all_t, all_n, all_h = [], [], 0
     all_stage = {s: [] for s in STAGES}
+    cascade = Planner(calib, grid, GripperModel(cell=grid.cell), cfg, threads=args.threads,
+                      cascade=True)
+    if args.all_runs:
+        for _ in range(2):                               # the distiller's first fit
+            cascade.plan(depth, model, rng)
     for _ in range(args.all_runs):
-        pa = planner.plan(depth, model, rng, all_handles=True)
+        pa = cascade.plan(depth, model, rng)
         all_t.append(pa.timings["total"])
         for s in STAGES:
             all_stage[s].append(pa.timings.get(s, 0.0))
-        all_n = len(pa.candidates)
+        all_n.append(len(pa.candidates))
+        all_h = len(pa.handles)
     all_ms = 1e3 * statistics.median(all_t) if all_t else None
 
     lag = loop_lag(planner, depth, model, max(args.runs, 5))
+    lag_c = loop_lag(cascade, depth, model, max(args.all_runs, 5))
     ratios = [dtcwt_speedup(cfg.small_shape, args.dtcwt_n, cfg.nlevels, max(args.runs, 5)),
               dtcwt_speedup((40, 20), args.dtcwt_n, cfg.nlevels, max(args.runs, 5))]
 
@@ -190,9 +200,11 @@ def main(argv=None) -> int:
     for s in STAGES:
         a = 1e3 * statistics.median(all_stage[s]) if all_t else float("nan")
         print(f"{s:<12}{med[s]:>20.2f}{a:>26.1f}")
-    print(f"\nall handles: {all_n} candidates")
-    print(f"\nevent-loop lag while planning in a thread ({lag['samples']} ticks of 1 ms): "
-          f"p50 {lag['p50']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.1f} ms")
+    print(f"\nall handles: the cheap score on {all_h} closed handles (runs of a grasp "
+          f"merged), {statistics.median(all_n) if all_n else 0:.0f} candidates in full")
+    for name, lg in (("planning", lag), ("planning through the cascade", lag_c)):
+        print(f"\nevent-loop lag while {name} in a thread ({lg['samples']} ticks of 1 ms): "
+              f"p50 {lg['p50']:.2f} ms, p99 {lg['p99']:.2f} ms, max {lg['max']:.1f} ms")
     print(f"\n{'DTCWT image':<14}{'dtcwt ms/img':>14}{'batch ms':>10}{'speedup':>9}"
           f"   (N = {args.dtcwt_n}, {cfg.nlevels} levels)")
     for r in ratios:
@@ -210,11 +222,16 @@ def main(argv=None) -> int:
         "score_ms": round(med["score"], 2),
         "loop_lag_ms_p99": round(lag["p99"], 2),
         "loop_lag_ms_max": round(lag["max"], 1),
+        "loop_lag_cascade_ms_p99": round(lag_c["p99"], 2),
         "predict_jobs": args.predict_jobs,
         "threads": planner.threads,
         "candidates": int(statistics.median(n_cand)),
         "closed_handles": int(n_handles),
-        "all_candidates": int(all_n),
+        "all_closed_handles": int(all_h),
+        "all_candidates": int(statistics.median(all_n)) if all_n else 0,
+        "all_cheap_ms": round(1e3 * statistics.median(all_stage["cheap"]), 2) if all_t else None,
+        "all_distill_ms": (round(1e3 * statistics.median(all_stage["distill"]), 2)
+                           if all_t else None),
         "runs": args.runs,
     }
     print(json.dumps(out))

@@ -225,12 +225,14 @@ def _sample_raw(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _sample_blocks(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pixel, d,
-                   row_lo, row_hi, want_unknown, out_hc, out_uc):  # pragma: no cover
+                   row_lo, row_hi, want_unknown, out_hc, out_uc, out_sh,
+                   out_su):  # pragma: no cover - compiled
     """Strips averaged over column blocks of d (the last column repeated to
     fill): out_hc (S, n_rows, ceil(n_cols / d)) float64 heights and, if
     want_unknown, out_uc the unknown fractions; the same samples as
-    ``_sample_raw``, summed in the same order, without storing them. Strips
-    are shared among numba's threads."""
+    ``_sample_raw``, summed in the same order, without storing them. Then,
+    while the strip is in cache, their sums over d rows (``_strip_sums``) into
+    out_sh / out_su. Strips are shared among numba's threads."""
     ny, nx = hm.shape
     rc = 0.5 * (n_rows - 1)
     kc = 0.5 * (n_cols - 1)
@@ -276,26 +278,28 @@ def _sample_blocks(hm, unknown, x0, y0, cell, cx, cy, ca, sa, n_rows, n_cols, pi
                 out_hc[s, r, b] = acc_h * inv_d
                 if want_unknown:
                     out_uc[s, r, b] = acc_u * inv_d
+        _strip_sums(out_hc, s, d, row_lo[s], row_hi[s], out_sh)
+        if want_unknown:
+            _strip_sums(out_uc, s, d, row_lo[s], row_hi[s], out_su)
 
 
 @numba.njit(cache=True, nogil=True)
-def _row_sums(hc, d, lo, hi, out):  # pragma: no cover - compiled
+def _strip_sums(hc, s, d, lo, hi, out):  # pragma: no cover - compiled
     """out[s, r, j] = hc[s, r, j] + ... + hc[s, r + d - 1, j] (in that order) for
-    lo[s] <= r <= hi[s] - d: every row block a window of strip s can start at."""
+    lo <= r <= hi - d: every row block a window of strip s can start at."""
     w = hc.shape[2]
-    for s in range(hc.shape[0]):
-        for r in range(lo[s], hi[s] - d + 1):
-            for j in range(w):
-                acc = 0.0
-                for t in range(d):
-                    acc += hc[s, r + t, j]
-                out[s, r, j] = acc
+    for r in range(lo, hi - d + 1):
+        for j in range(w):
+            acc = 0.0
+            for t in range(d):
+                acc += hc[s, r + t, j]
+            out[s, r, j] = acc
 
 
 @numba.njit(cache=True, nogil=True)
 def _cut_blocks(sums, strip, row0, z, d, n_out, out):  # pragma: no cover - compiled
     """Row-block means of slice windows, minus z: out[m, i, j] =
-    sums[strip[m], row0[m] + i d, j] / d - z[m] (``_row_sums``); strip,
+    sums[strip[m], row0[m] + i d, j] / d - z[m] (``_Strips.blocks``); strip,
     row0, z (M,); out (M, n_out, w)."""
     inv_d = 1.0 / d
     w = sums.shape[2]
@@ -373,19 +377,23 @@ class _Strips:
         return heights, flags
 
     def blocks(self, cfg: FeatureConfig, want_unknown: bool):
-        """Column-block means (heights (S, L, w), unknown fractions or None)."""
+        """Sums over ``downsample`` rows of the column-block means, (heights
+        (S, L, w), unknown fractions or None): block r of a window starting
+        at strip row r0 + i d is sums[:, r0 + i d] / d."""
         g, b = self.grid, self.base
         n_rows = cfg.slice_rows + 2 * self.margin
         w = cfg.small_shape[1]
-        hc = np.empty((len(b), n_rows, w))
-        uc = np.empty((len(b), n_rows, w) if want_unknown else (1, 1, 1))
+        shape = (len(b), n_rows, w)
+        hc, sh = np.empty(shape), np.empty(shape)
+        uc, su = (np.empty(shape), np.empty(shape)) if want_unknown else (
+            np.empty((1, 1, 1)), np.empty((1, 1, 1)))
         lo, hi = self.rows(cfg, np.arange(len(b)))
         with section():
             _sample_blocks(self.hm, self.unknown, g.x0, g.y0, g.cell,
                            np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1]),
                            np.cos(b[:, 2]), np.sin(b[:, 2]), n_rows, cfg.slice_cols,
-                           cfg.pixel, cfg.downsample, lo, hi, want_unknown, hc, uc)
-        return hc, (uc if want_unknown else None)
+                           cfg.pixel, cfg.downsample, lo, hi, want_unknown, hc, uc, sh, su)
+        return sh, (su if want_unknown else None)
 
     def window_rows(self, i) -> np.ndarray:
         """Strip row of slice row 0 for candidates i, (len(i), 3): left, centre, right."""
@@ -572,10 +580,7 @@ def compute_features(hm, unknown, grid: Grid, handles: Handles,
     cs = CandidateSlices(st, cfg)
     if n == 0:
         return np.empty((0, feature_length(cfg)), np.float32), cs
-    hc, uc = st.blocks(cfg, cfg.use_unknown)
-    lo, hi = st.rows(cfg, np.arange(len(st.base)))
-    sums = np.empty_like(hc)
-    _row_sums(hc, d, lo, hi, sums)
+    sums, usums = st.blocks(cfg, cfg.use_unknown)
     row0 = np.ascontiguousarray(st.window_rows(np.arange(n)).reshape(-1))     # (3n,)
     h, w = cfg.small_shape
     # distinct (strip, first row, z): one image each
@@ -586,8 +591,6 @@ def compute_features(hm, unknown, grid: Grid, handles: Handles,
     _cut_blocks(sums, strip3[first], row0[first], z3[first], d, h, images)
     small_u = None
     if cfg.use_unknown:
-        usums = np.empty_like(uc)
-        _row_sums(uc, d, lo, hi, usums)
         small_u = np.empty((n * N_SLICES, h, w))
         _cut_blocks(usums, strip3, row0, np.zeros(n * N_SLICES), d, h, small_u)
     return _assemble(images, which.reshape(n, N_SLICES), small_u, handles, cfg), cs

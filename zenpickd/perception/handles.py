@@ -170,6 +170,7 @@ def _search_angle(a, hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, 
     kw = Wc // 2
     s_max = n_cols[a]
     work = np.empty(s_max, np.float32)
+    work2 = np.empty(s_max, np.float32)
     line = np.empty(s_max, np.float32)
     rv = np.empty(s_max + 1, np.float32)
     rs = np.empty(s_max + 1, np.int64)
@@ -220,21 +221,25 @@ def _search_angle(a, hm_flat, unknown, tab, tab_off, row_off, lo, hi, vlo, vhi, 
         op = (r + kw) * S
         for s in range(v0 - kt, v1 + kt):
             work[s] = max(suf[oq + s], pre[op + s])
+        # doubling windows, each pass into the other buffer (so it vectorises)
+        src_b = work
+        dst_b = work2
         width = 1
         while 2 * width <= T:
             for s in range(v0 - kt, v1 + kt - width):
-                work[s] = max(work[s], work[s + width])
+                dst_b[s] = max(src_b[s], src_b[s + width])
+            src_b, dst_b = dst_b, src_b
             width *= 2
-        # work[s] = max over [s, s + width); two such windows cover T cells
+        # src_b[s] = max over [s, s + width); two such windows cover T cells
         L = v1 - v0
         b = kt - width + 1
-        lo_h = np.inf
-        hi_h = -np.inf
         for i in range(L):
-            m = max(work[v0 + i - kt], work[v0 + i + b])
-            line[i] = m
-            lo_h = min(lo_h, m)
-            hi_h = max(hi_h, m)
+            line[i] = max(src_b[v0 + i - kt], src_b[v0 + i + b])
+        lo_h = line[0]
+        hi_h = line[0]
+        for i in range(1, L):
+            lo_h = min(lo_h, line[i])
+            hi_h = max(hi_h, line[i])
         if hi_h - lo_h < min_rise:
             continue
         dr = (r - 0.5 * (R - 1)) * cell

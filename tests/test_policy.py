@@ -154,9 +154,12 @@ def test_bench_quick_reports_the_figures():
                           "--quick"], capture_output=True, text=True, timeout=240, check=True)
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     for key in ("decision_ms", "all_handles_ms", "dtcwt_speedup", "heightmap_ms",
-                "handles_ms", "features_ms", "score_ms"):
-        assert key in figures
+                "handles_ms", "features_ms", "score_ms", "all_cheap_ms", "all_distill_ms",
+                "loop_lag_ms_p99", "loop_lag_cascade_ms_p99", "threads"):
+        assert figures[key] is not None, key
     assert figures["candidates"] > 0 and figures["dtcwt_speedup"] > 1
+    # the cascade scored every (merged) closed handle cheaply, a few hundred in full
+    assert figures["all_closed_handles"] > figures["all_candidates"] > 0
 
 
 def test_not_worth_picking_follows_the_models_base_rate(tmp_path):
@@ -189,3 +192,20 @@ def test_not_worth_picking_follows_the_models_base_rate(tmp_path):
                   p_low=0.0).reason == "nothing_worth_picking"
     assert choose(s, np.random.default_rng(0), low=pl.low_for(model(3, 30)),
                   p_low=0.0).reason == "best"
+
+
+def test_two_planners_in_two_threads_decide_as_one_does():
+    """The parallel kernels run one at a time (their threading layer must not
+    be entered from two threads at once): planners in two threads decide
+    exactly as they do alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    planner, depth = _scene()
+    other, _ = _scene()
+    model = ConstantModel(lambda x: np.clip(x[:, -1] * 5, 0, 1))
+    alone = [planner.plan(depth, model, rng(s)).chosen for s in range(4)]
+    with ThreadPoolExecutor(2) as pool:
+        futs = [pool.submit(p.plan, depth, model, rng(s))
+                for s in range(4) for p in (planner, other)]
+        together = [f.result().chosen for f in futs]
+    assert together[0::2] == alone and together[1::2] == alone

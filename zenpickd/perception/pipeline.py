@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +25,7 @@ from zenpickd.perception.grid import Grid
 from zenpickd.perception.handles_types import Handles
 from zenpickd.perception.policy import Choice, choose
 
-__all__ = ["Plan", "Planner", "score_candidates"]
+__all__ = ["Plan", "Planner", "score_candidates", "warm_kernels"]
 
 
 @dataclass
@@ -82,6 +83,40 @@ def score_candidates(model, features: np.ndarray) -> np.ndarray:
     if hasattr(model, "score"):
         return np.asarray(model.score(features), dtype=np.float64).reshape(-1)
     raise TypeError(f"model must have predict_proba(X) or score(X), got {type(model).__name__}")
+
+
+_warm_lock = threading.Lock()
+_warm = False
+
+
+def warm_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels a plan with a model
+    and the cascade use, on tiny inputs, once per process: the first plan
+    calls it, so the daemon's warm-up plan on a blank frame (no model) also
+    readies the compiled forest and the cascade instead of the first pick."""
+    global _warm
+    with _warm_lock:
+        if _warm:
+            return
+        from sklearn.ensemble import ExtraTreesClassifier
+
+        from zenpickd.perception.cascade import CHEAP_NAMES, Distiller, cheap_features
+        from zenpickd.perception.handles import _merge_runs_nb
+        from zenpickd.perception.treescore import compiled
+
+        x = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, 0.0], [1.0, 1.0]], np.float32)
+        compiled(ExtraTreesClassifier(2, random_state=0).fit(x, [0, 1, 0, 1])).scores(x)
+        g = Grid(nx=4, ny=4)
+        h = Handles(*(np.full(1, v) for v in (0.01, 0.01, 0.0, 0.0, 0.01, 0.0, 0.01)))
+        cheap = cheap_features(np.zeros(g.shape), None, g, 0.025, h, np.zeros(1))
+        d = Distiller(trees=1)
+        d.add(0, np.zeros((2, len(CHEAP_NAMES))), np.zeros((2, 1), np.float32),
+              np.array([0, 1]), np.array([0.0, 1.0]))
+        d.fit(0, None)
+        d.predict(cheap)
+        z = np.zeros(1, np.int32)
+        _merge_runs_nb(z, z, z, z + 2, np.zeros(1, np.float32), np.array([4]), 2, 0.0)
+        _warm = True
 
 
 class Planner:
@@ -175,6 +210,7 @@ class Planner:
         the planner's ``cascade``; it needs a model, stage 1 samples).
         """
         with self._threads():
+            warm_kernels()
             t0 = time.perf_counter()
             hm, unknown = self.heightmap(depth)
             t_hm = time.perf_counter() - t0

@@ -70,8 +70,9 @@ async def cia402_backend():
     with running(cell):
         emu = Cia402Gantry(cell, channel=channel, settings=DriveSettings(event_timer=0))
         emu.start()
-        g = Canopen402Gantry(interface="virtual", channel=channel, sdo_timeout=0.2,
-                             travel=TRAVEL)
+        # silence limits for a loaded box: detection is measured in test_drv_canopen402
+        g = Canopen402Gantry(interface="virtual", channel=channel, sdo_timeout=0.5,
+                             lost_max=1.0, deadman=1.5, travel=TRAVEL)
 
         def sent() -> int:        # set-points and enables; the stop's halt is not motion
             n = 0
@@ -173,5 +174,41 @@ def test_halt_ends_a_move_without_latching(backend):
             assert not g.latch.latched
             got = await g.move_to(Pose(0.5, 0.5, 0.3), timeout=10)
             assert got.x == pytest.approx(0.5, abs=2e-4)
+
+    run(main())
+
+
+def test_a_queued_path_passes_its_waypoints_and_a_stop_empties_it(backend):
+    from drivers.gantry.path import Waypoint
+
+    async def main():
+        async with backend() as (g, sent):
+            await g.home(timeout=30)
+            await g.move_to(Pose(0.3, 0.3, 0.4), timeout=10)
+            n = sent()
+            with pytest.raises(DeviceRefused, match=r"^gantry\.z: target z=0\.7"):
+                await g.queue([Pose(0.5, 0.5, 0.4), Pose(0.5, 0.5, 0.7)])
+            assert sent() == n, "a path with a waypoint out of travel was partly sent"
+            wps = [Waypoint(Pose(0.8, 0.3, 0.4), 0.05), Waypoint(Pose(0.8, 0.3, 0.15), 0.0),
+                   Waypoint(Pose(0.8, 0.3, 0.4), 0.05), Pose(0.5, 0.6, 0.4)]
+            m = await g.queue(wps, timeout=10)
+            assert len(m.arrivals) == 4 and list(m.arrivals) == sorted(m.arrivals)
+            assert m.arrivals[-1] > 0.3
+            low = await m.wait(1)
+            assert low.z == pytest.approx(0.15, abs=2e-4)     # a stopped waypoint: exact
+            end = await m.wait()
+            assert end.as_tuple() == pytest.approx((0.5, 0.6, 0.4, 0.0), abs=2e-4)
+            # a stop in the middle of a path: its waits raise, nothing more is sent
+            m = await g.queue([Pose(1.3, 0.1, 0.4), Pose(0.2, 0.9, 0.4)], speed=0.05,
+                              timeout=60)
+            await _moving(g, end)
+            await g.stop("stop in a path")
+            with pytest.raises(DeviceError):
+                await m.wait()
+            k = sent()
+            await asyncio.sleep(0.5)
+            assert sent() == k
+            with pytest.raises(DeviceLatched):
+                await g.queue([Pose(0.5, 0.5, 0.3)])
 
     run(main())

@@ -17,7 +17,7 @@ import abc
 import math
 from dataclasses import dataclass
 
-from drivers.errors import DeviceRefused
+from drivers.errors import DeviceError, DeviceRefused
 from drivers.health import Health
 from drivers.latch import Latching
 
@@ -88,6 +88,65 @@ class Travel:
         return self.violation(pose) is None
 
 
+class Motion:
+    """A queued path on its way (``Gantry.queue``): ``targets`` the waypoint poses,
+    ``arrivals`` the predicted times (s after the queue call) at each; ``wait(i)``
+    returns the reached pose of waypoint ``i`` (default: the last) or raises what
+    ended the path (a stop, a fault, a timeout). Queueing and waiting are two
+    calls, so a caller can act on the predictions before the gantry gets there.
+
+    The backend runs the path in ``task`` and calls ``arrived(pose)`` as each
+    waypoint is reached (or passed, blended)."""
+
+    def __init__(self, targets: tuple[Pose, ...], arrivals: tuple[float, ...]) -> None:
+        import asyncio
+
+        self.targets, self.arrivals = tuple(targets), tuple(arrivals)
+        self.reached: list[Pose] = []
+        self.task: asyncio.Future | None = None
+        self._changed = asyncio.Event()
+
+    def start(self, coro) -> Motion:
+        import asyncio
+
+        self.task = asyncio.ensure_future(coro)
+        self.task.add_done_callback(lambda _t: self._changed.set())
+        self.task.add_done_callback(lambda t: t.cancelled() or t.exception())  # retrieved
+        return self
+
+    def arrived(self, pose: Pose) -> None:
+        self.reached.append(pose)
+        self._changed.set()
+
+    @property
+    def duration(self) -> float:
+        return self.arrivals[-1] if self.arrivals else 0.0
+
+    def done(self) -> bool:
+        return self.task is not None and self.task.done()
+
+    async def wait(self, index: int = -1) -> Pose:
+        """Wait until waypoint ``index`` is reached (it may have been passed, blended)."""
+        n = len(self.targets)
+        i = index % n
+        while len(self.reached) <= i:
+            if self.task is None:
+                raise RuntimeError("motion not started")
+            if self.task.done():
+                self.task.result()                     # raises what ended the path
+                if len(self.reached) <= i:
+                    raise RuntimeError(f"path ended after {len(self.reached)} of {n} "
+                                       "waypoints")
+                break
+            self._changed.clear()
+            await self._changed.wait()
+        return self.reached[i]
+
+    def cancel(self) -> None:
+        if self.task is not None:
+            self.task.cancel()
+
+
 class Gantry(Latching, abc.ABC):
     """A 4-axis gantry. Backends set ``name``, ``limits`` and ``travel`` and
     implement ``connect``, ``_home``, ``_move_to``, ``_halt``, ``pose``,
@@ -148,6 +207,45 @@ class Gantry(Latching, abc.ABC):
         if not self.homed:
             raise DeviceRefused(self.name, "not homed: call home() first")
         return await self._move_to(pose, float(speed), timeout)
+
+    async def queue(self, waypoints, speed: float = 1.0, timeout: float = 10.0) -> Motion:
+        """Queue a path of waypoints (``drivers.gantry.path.Waypoint`` or ``Pose``;
+        a waypoint's ``blend`` m is its zone: it is passed, not stopped at) and return
+        at once with its ``Motion``. The same checks as ``move_to`` run on every
+        waypoint before anything is sent; ``timeout`` s bounds each waypoint beyond
+        its predicted arrival; ``stop()`` empties the queue (the waits raise)."""
+        from drivers.gantry.path import Waypoint
+
+        self.latch.check("path")
+        if not (isinstance(speed, int | float) and 0.0 < speed <= 1.0):
+            raise ValueError(f"{self.name}: speed scale must be in (0, 1], got {speed}")
+        wps = [w if isinstance(w, Waypoint) else Waypoint(w) for w in waypoints]
+        if not wps:
+            raise ValueError(f"{self.name}: a path needs at least one waypoint")
+        for w in wps:
+            self.check_target(w.pose)
+        if not self.homed:
+            raise DeviceRefused(self.name, "not homed: call home() first")
+        return await self._queue(wps, float(speed), timeout)
+
+    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+        """Backends without blending: the waypoints one after the other, each a
+        checked ``_move_to`` (stopped at), in a task; arrivals predicted rest to rest."""
+        from drivers.gantry.path import plan_path
+
+        here = await self.pose()
+        plan = plan_path(here, [w.pose for w in waypoints], self.limits, speed)
+        stops = self.stop_count
+        motion = Motion(tuple(w.pose for w in waypoints), plan.arrivals)
+
+        async def run() -> None:
+            for w in waypoints:
+                if self.stop_count != stops:
+                    raise DeviceError(self.name, f"path stopped ({self.latch.reason})")
+                self.latch.check(f"move to {w.pose}")
+                motion.arrived(await self._move_to(w.pose, speed, timeout))
+
+        return motion.start(run())
 
     # -- backend hooks ---------------------------------------------------------------
     @abc.abstractmethod

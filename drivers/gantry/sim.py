@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from drivers.errors import DeviceError, DeviceFault, DeviceLost
-from drivers.gantry.base import AXES, Gantry, MotionLimits, Pose, Travel
+from drivers.gantry.base import AXES, Gantry, Motion, MotionLimits, Pose, Travel
+from drivers.gantry.path import plan_path
 from drivers.health import Health, HealthState
 from drivers.sim.lockstep import advance_until
 
@@ -72,6 +73,41 @@ class SimGantry(Gantry):
         if self.stop_count != stops:
             raise DeviceError(self.name, f"move to {pose}: stopped ({self.latch.reason})")
         return await self.pose()
+
+    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+        """The whole path planned blended (``drivers.gantry.path``) and run by the
+        world's gantry model; each wait steps the world to its arrival."""
+        self._check_ready()
+        w = self.world
+        with w.lock:
+            here = Pose(*(w.gantry.position[ax] for ax in AXES))
+            plan = plan_path(here, waypoints, self.limits, speed)
+            w.gantry.command_plan(plan)
+            t_start = w.t
+        stops = self.stop_count
+        motion = Motion(tuple(wp.pose for wp in waypoints), plan.arrivals)
+
+        async def run() -> None:
+            for i, arr in enumerate(plan.arrivals):
+                def there(arr=arr) -> bool:
+                    return (w.t - t_start >= arr - 1e-9 or not w.gantry.moving or w.estop
+                            or self.stop_count != stops)
+                left = max(0.0, arr - (w.t - t_start))
+                try:
+                    await advance_until(w, there, left + timeout, self.name,
+                                        f"path to waypoint {i} {waypoints[i].pose}")
+                except DeviceError:
+                    with w.lock:
+                        w.gantry.halt()
+                    raise
+                if w.estop:
+                    raise DeviceFault(self.name, "e-stop active")
+                if self.stop_count != stops:
+                    raise DeviceError(self.name, f"path stopped ({self.latch.reason})")
+                # where it was at the arrival (the world may have stepped a little past)
+                motion.arrived(plan.pose(arr) if w.t - t_start >= arr else await self.pose())
+
+        return motion.start(run())
 
     async def _halt(self) -> None:
         with self.world.lock:

@@ -80,6 +80,17 @@ class _RecordingGantry(GantryModel):
                 raise DeviceFault("gantry.x", "EMCY 0x8611 following error (injected)")
         return super().command(target, speed)
 
+    def command_plan(self, plan):
+        w = self.world
+        if w is not None:
+            end = plan.end
+            w._log("gantry", dict(zip(("x", "y", "z", "yaw"), end.as_tuple(), strict=True)))
+            if w.fail_next_move:
+                w.fail_next_move = False
+                self.halt()
+                raise DeviceFault("gantry.x", "EMCY 0x8611 following error (injected)")
+        return super().command_plan(plan)
+
 
 class KinematicWorld:
     def __init__(self, config: KinematicConfig | None = None, seed: int = 0,

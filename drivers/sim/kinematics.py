@@ -186,6 +186,8 @@ class GantryModel:
     _axis_moves: dict[str, AxisMove] = field(default_factory=dict)
     _follow: object = None
     _followed: dict[str, float] = field(default_factory=dict)
+    _plan: object = None            # a drivers.gantry.path.PathPlan in progress
+    _plan_t: float = 0.0
 
     def command(self, target: dict[str, float], speed: float = 1.0) -> float:
         """Start a move to ``target`` (a subset of axes); returns its duration (s)."""
@@ -201,6 +203,13 @@ class GantryModel:
         self._profiles, self._t = profiles, 0.0
         self._axis_moves = {}
         return total
+
+    def command_plan(self, plan) -> float:
+        """Run a planned path (``drivers.gantry.path.PathPlan``) from now; it must
+        start where the axes stand. Returns its duration (s)."""
+        self._profiles, self._axis_moves = {}, {}
+        self._plan, self._plan_t = plan, 0.0
+        return float(plan.duration)
 
     def move_axes(self, target: dict[str, float], v: dict[str, float],
                   a: dict[str, float]) -> float:
@@ -236,12 +245,15 @@ class GantryModel:
         """Stop where the axes are now (an ideal quick stop)."""
         self._profiles = {}
         self._axis_moves = {}
+        self._plan = None
 
     # -- one axis on its own (an independent drive) ------------------------------
     def axis_velocity(self, ax: str) -> float:
         """Velocity of one axis now (m/s, rad/s)."""
         if ax in self._followed:
             return self._followed[ax]
+        if self._plan is not None:
+            return self._plan.at(self._plan_t)[1][ax]
         if ax in self._axis_moves:
             m = self._axis_moves[ax]
             return m.at(m.t)[1]
@@ -287,16 +299,23 @@ class GantryModel:
 
     @property
     def moving(self) -> bool:
-        return (any(self._t < p.duration for p in self._profiles.values())
+        return ((self._plan is not None and self._plan_t < self._plan.duration)
+                or any(self._t < p.duration for p in self._profiles.values())
                 or any(m.t < m.duration for m in self._axis_moves.values())
                 or any(v != 0.0 for v in self._followed.values()))
 
     def remaining(self) -> float:
         """Seconds until the current move completes (0 when idle)."""
+        plan = [self._plan.duration - self._plan_t] if self._plan is not None else []
         return max([p.duration - self._t for p in self._profiles.values()]
-                   + [m.duration - m.t for m in self._axis_moves.values()], default=0.0)
+                   + [m.duration - m.t for m in self._axis_moves.values()] + plan, default=0.0)
 
     def step(self, dt: float) -> None:
+        if self._plan is not None:
+            self._plan_t += dt
+            self.position.update(self._plan.at(self._plan_t)[0])
+            if self._plan_t >= self._plan.duration:
+                self._plan = None
         self._t += dt
         for ax, p in self._profiles.items():
             self.position[ax] = p.at(self._t)[0]

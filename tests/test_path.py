@@ -1,0 +1,85 @@
+"""Blended paths (drivers/gantry/path.py): exact ends, limits kept, zones kept,
+and shorter than stopping at every waypoint."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.gantry.base import MotionLimits, Pose
+from drivers.gantry.path import Waypoint, plan_path, rest_to_rest
+
+LIM = MotionLimits()
+coord = st.floats(0.0, 1.4, allow_nan=False)
+poses = st.builds(Pose, coord, coord, st.floats(0.0, 0.6), st.floats(-3.0, 3.0))
+paths = st.lists(st.tuples(poses, st.sampled_from([0.0, 0.01, 0.05, 0.2])), min_size=1,
+                 max_size=5)
+
+
+def _sample(plan, n=2000):
+    ts = np.linspace(0.0, plan.duration, n)
+    pos = np.array([[plan.at(t)[0][ax] for ax in ("x", "y", "z", "yaw")] for t in ts])
+    vel = np.array([[plan.at(t)[1][ax] for ax in ("x", "y", "z", "yaw")] for t in ts])
+    return ts, pos, vel
+
+
+@settings(max_examples=150, deadline=None)
+@given(start=poses, path=paths, speed=st.sampled_from([1.0, 0.5]))
+def test_paths_end_exactly_keep_the_limits_and_the_zones(start, path, speed):
+    wps = [Waypoint(p, b) for p, b in path]
+    plan = plan_path(start, wps, LIM, speed)
+    assert plan.pose(plan.duration + 1.0).as_tuple() == pytest.approx(wps[-1].pose.as_tuple(),
+                                                                       abs=1e-9)
+    ts, pos, vel = _sample(plan)
+    vmax = np.array([LIM.v_xy, LIM.v_xy, LIM.v_z, LIM.v_yaw]) * speed
+    amax = np.array([LIM.a_xy, LIM.a_xy, LIM.a_z, LIM.a_yaw]) * speed * speed
+    assert np.all(np.abs(vel) <= vmax * (1 + 1e-6) + 1e-9)
+    if len(ts) > 2 and plan.duration > 0:
+        acc = np.diff(vel, axis=0) / np.diff(ts)[:, None]
+        assert np.all(np.abs(acc) <= amax * 1.02 + 1e-6)
+    # each blended waypoint is passed within its zone; a stopped one exactly
+    for wp in wps:
+        d = np.min(np.linalg.norm(pos[:, :3] - np.array(wp.pose.as_tuple()[:3]), axis=1))
+        assert d <= wp.blend + 2.5 * plan.duration / 2000 + 1e-6
+    # never slower than stopping at each waypoint; equal when nothing is blended
+    stops, here = 0.0, start
+    for wp in wps:
+        stops += rest_to_rest(here, wp.pose, LIM, speed)
+        here = wp.pose
+    assert plan.duration <= stops + 1e-9
+    if all(wp.blend == 0 for wp in wps[:-1]):
+        assert plan.duration == pytest.approx(stops, abs=1e-9)
+    assert list(plan.arrivals) == sorted(plan.arrivals)
+    assert plan.arrivals[-1] == pytest.approx(plan.duration)
+
+
+def test_an_approach_flowing_into_a_descent_saves_the_ramp_time():
+    start = Pose(0.75, 1.3, 0.45)
+    above, grasp = Pose(0.3, 0.5, 0.45, 1.0), Pose(0.3, 0.5, 0.1, 1.0)
+    stopped = plan_path(start, [Waypoint(above, 0.0), grasp], LIM)
+    blended = plan_path(start, [Waypoint(above, 0.05), grasp], LIM)
+    saved = stopped.duration - blended.duration
+    assert 0.05 < saved < 0.3, saved            # about one ramp of the shorter leg
+    # the descent starts before the travel ends, never below the grasp height
+    _, pos, _ = _sample(blended)
+    assert pos[:, 2].min() >= 0.1 - 1e-9
+
+
+def test_a_corner_where_an_axis_turns_back_is_not_blended():
+    a, b, c = Pose(0.0, 0.0, 0.3), Pose(1.0, 0.0, 0.3), Pose(0.2, 0.5, 0.3)
+    blended = plan_path(a, [Waypoint(b, 0.2), c], LIM)
+    stopped = plan_path(a, [b, c], LIM)
+    assert blended.duration == pytest.approx(stopped.duration)
+
+
+def test_bad_blends_and_speeds_are_refused():
+    with pytest.raises(ValueError, match="zone radius"):
+        Waypoint(Pose(0, 0, 0), -0.1)
+    with pytest.raises(ValueError, match="zone radius"):
+        Waypoint(Pose(0, 0, 0), math.nan)
+    with pytest.raises(ValueError, match="speed scale"):
+        plan_path(Pose(0, 0, 0), [Pose(1, 0, 0)], LIM, speed=0)

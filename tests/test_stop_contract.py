@@ -52,8 +52,11 @@ def test_safe_stop_in_every_phase_leaves_no_motion_after_it(tmp_path, phase, del
             lambda t: at_fault.append(len(world.commands)) if t.request == "fault" else None)
         loop = asyncio.get_running_loop()
 
+        armed = [True]
+
         def inject(p):
-            if p is phase and not at_fault:
+            if p is phase and armed[0]:
+                armed[0] = False
                 loop.call_later(delay, lambda: loop.create_task(
                     sup.safe_stop(f"injected in {p.value}")))
 
@@ -425,7 +428,8 @@ def test_a_handle_out_of_reach_is_skipped_and_nothing_moves(tmp_path):
         await sup.rpc_start()
         await _until(lambda: len(results) >= 2, "two decisions")
         await sup.rpc_stop()
-        assert all(r.verdict == "nothing" and r.reason == "out_of_reach" for r in results)
+        got = [(r.verdict, r.reason) for r in results]
+        assert all(g == ("nothing", "out_of_reach") for g in got), got
         moves = [c for c in world.commands[n:] if c.kind == "gantry"]
         assert all(c.value["x"] <= 1.0 for c in moves)           # only the park
         assert sup.stats.total_attempts == 0

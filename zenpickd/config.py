@@ -134,6 +134,11 @@ class SimConfig(_Strict):
     """Override the object-mix file's count."""
     world: dict[str, Any] = Field(default_factory=dict)
     """Extra WorldConfig fields, forwarded by name."""
+    compute_latency: float | None = Field(default=None, ge=0.0)
+    """Charged on the sim clock for each capture and plan (s); None: the measured
+    wall time (the honest clock: computing is never free)."""
+    camera_fps: float = Field(default=30.0, ge=0.0)
+    """The sim camera's frame rate: a capture waits for the next frame (0: none)."""
 
 
 class PickingConfig(_Strict):
@@ -152,6 +157,18 @@ class PickingConfig(_Strict):
     from the travel height in one move."""
     release_dwell: float = Field(default=0.1, ge=0.0)
     """Wait at the chute after the release command before leaving (s)."""
+    blend: float = Field(default=0.05, ge=0.0, le=0.3)
+    """Zone radius of the corners passed without stopping (m): the climb into the
+    travel, the lift into the carry, the approach into the descent when the
+    fingers are open in time; 0: stop at every corner."""
+    prefetch: bool = True
+    """Capture and plan the next pick while carrying (the gripper out of view)."""
+    max_frame_age: float = Field(default=1.5, gt=0.0)
+    """A prefetched plan whose frame is older (s) is planned again."""
+    replan_radius: float = Field(default=0.15, ge=0.0)
+    """A prefetched handle within this distance (m) of the last grasp is planned again."""
+    finger_speed: float = Field(default=0.5, gt=0.0)
+    """The slowest opening speed of the fingers (m/s), to predict when they are open."""
     lift_height: float = Field(default=0.40, gt=0.0)
     belt_speed: float = Field(default=0.05, ge=0.0)
     """Belt speed in continuous mode, m/s."""

@@ -78,6 +78,7 @@ class PickingJob:
         sup = self.sup
         if sup.state.job is Job.PAUSING:
             sup.state.apply("safe_point")
+            sup.picker.drop_prefetch()        # its frame would be old on resume
             await sup.belt.halt()
             self._belt_mode = None
             log.info("paused_at_safe_point")
@@ -126,6 +127,7 @@ class PickingJob:
     async def _end(self) -> None:
         """A stopped job: halt the belt, park the gantry above the chute side."""
         sup = self.sup
+        sup.picker.drop_prefetch()
         await sup.picker.settle_release()
         await sup.belt.halt()
         await park(sup.devices.gantry, sup.cfg)

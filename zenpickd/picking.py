@@ -76,6 +76,25 @@ class PickSettings:
     fingers go on opening during the next approach."""
     watch_period: float = 0.05
     """Opening-sensor period while carrying to the chute (s)."""
+    blend: float = 0.05
+    """Zone radius (m) of the corners the gantry passes without stopping: the
+    climb into the travel, the lift into the carry, and the approach into the
+    descent when the fingers are already open (0: stop at every corner)."""
+    prefetch: bool = True
+    """Capture and plan the next pick while carrying, once the gripper has left
+    the camera's working area."""
+    view: tuple[float, float, float, float] | None = None
+    """The working area the camera sees (x0, x1, y0, y1, m): the gripper outside
+    it, by ``view_margin``, is out of the next frame."""
+    view_margin: float = 0.12
+    max_frame_age: float = 1.5
+    """A prefetched plan whose frame is older than this (s) is planned again."""
+    replan_radius: float = 0.15
+    """A prefetched handle this close (m) to the last grasp is planned again (the
+    last pick disturbed the pile there)."""
+    finger_speed: float = 0.5
+    """The slowest the opening changes (m/s): whether the fingers are open before
+    a blended descent begins is predicted with it (with a margin)."""
 
 
 @dataclass
@@ -97,10 +116,27 @@ class PickResult:
     attempt_id: int | None = None
     bad_frame: bool = False
     """The frame failed the frame check: nothing was planned, nothing is stored."""
+    prefetched: bool = False
+    """The decision was captured and planned during the last carry."""
 
     @property
     def attempted(self) -> bool:
         return self.verdict in ("success", "failure")
+
+
+@dataclass
+class _Decision:
+    """A captured and planned frame: its plan, the encoder at capture, when it was
+    captured (clock s), the wall time its capture and plan took, and the clock
+    time the computing began (to charge only what no motion overlapped)."""
+
+    plan: Any
+    enc0: float
+    t_frame: float
+    wall: float
+    t_begin: float
+    model_version: int | None
+    bad: PickResult | None = None
 
 
 def move_time(a: Pose, b: Pose, lim: MotionLimits) -> float:
@@ -179,6 +215,9 @@ class Picker:
         """Callables ``f(phase)`` run as each phase begins (tests inject faults there)."""
         self.belt_speed = 0.0
         self._opening: asyncio.Task | None = None   # release still opening the fingers
+        self._prefetch: asyncio.Task | None = None  # the next decision, made in the carry
+        self._release_width: float | None = None
+        self._last_grasp: tuple[float, float, float] | None = None   # (x, y, encoder)
 
     # -- phases -----------------------------------------------------------
     async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
@@ -228,47 +267,107 @@ class Picker:
         return Pose(*v)
 
     def abort(self) -> None:
-        """Cancel the release still opening the fingers (a safe stop opens nothing)."""
+        """Cancel the release still opening the fingers (a safe stop opens nothing)
+        and a decision being made in the background."""
         task, self._opening = self._opening, None
         if task is not None and not task.done():
             task.cancel()
+        self.drop_prefetch()
 
-    async def pick(self) -> PickResult:
-        """One pick cycle; raises driver errors (DeviceError) for the supervisor."""
-        phases: dict[str, float] = {}
-        cycle_t0 = self.clock.now()
-        # capture, paired with the encoder
+    def drop_prefetch(self) -> None:
+        task, self._prefetch = self._prefetch, None
+        if task is not None and not task.done():
+            task.cancel()
+
+    # -- deciding ---------------------------------------------------------------------
+    async def _decide(self, phases: dict[str, float]) -> _Decision:
+        """Capture (paired with the encoder), check the frame, plan (off the loop)."""
+        w0, t_begin = time.perf_counter(), self.clock.now()
         enc_before = await self.plc.belt_position()
-        frame = await self._timed(Phase.CAPTURE, self.camera.capture(timeout=self.s.phase_timeout),
-                                  phases)
+        frame = await self._timed(Phase.CAPTURE,
+                                  self.camera.capture(timeout=self.s.phase_timeout), phases)
         enc0 = 0.5 * (enc_before + await self.plc.belt_position())
+        t_frame = self.clock.now()
         depth = frame.depth
         if self.frame_limits is not None:
             from zenpickd.perception.frames import check_frame
 
             check = check_frame(depth, self.frame_limits)
             if not check.ok:
-                return PickResult("nothing", f"bad_frame: {check.reason}", phases=phases,
-                                  encoder_at_capture=enc0, bad_frame=True)
+                bad = PickResult("nothing", f"bad_frame: {check.reason}", phases=phases,
+                                 encoder_at_capture=enc0, bad_frame=True)
+                return _Decision(None, enc0, t_frame, time.perf_counter() - w0, t_begin,
+                                 None, bad)
             depth = check.depth
         model = self.model_slot.current() if self.model_slot is not None else None
         loop = asyncio.get_running_loop()
-        w0 = time.perf_counter()
+        w1 = time.perf_counter()
         plan = await self._timed(
             Phase.PLAN,
             loop.run_in_executor(self.executor, self.planner.plan, depth, model, self.rng),
-            phases,
-        )
-        plan_wall = time.perf_counter() - w0
+            phases)
+        phases["plan_wall"] = time.perf_counter() - w1
+        return _Decision(plan, enc0, t_frame, time.perf_counter() - w0, t_begin,
+                         getattr(model, "version", None))
+
+    def _start_prefetch(self) -> None:
+        if self.s.prefetch and self._prefetch is None:
+            self._prefetch = asyncio.ensure_future(self._decide({}))
+
+    async def _take_prefetch(self) -> _Decision | None:
+        """The decision made during the last carry, if it is still good: its frame
+        fresh, its handle away from the last grasp; None otherwise."""
+        task, self._prefetch = self._prefetch, None
+        if task is None:
+            return None
+        try:
+            dec = await task
+        except asyncio.CancelledError:
+            raise
+        except Exception as err:            # a device error surfaces in the fresh capture
+            log.warning("prefetch_failed", error=str(err))
+            return None
+        age = self.clock.now() - dec.t_frame
+        if age > self.s.max_frame_age:
+            log.info("prefetch_stale", age_s=round(age, 3))
+            return None
+        chosen = None if dec.plan is None else dec.plan.chosen
+        if chosen is not None and self._last_grasp is not None:
+            lx, ly, lenc = self._last_grasp
+            lx += dec.enc0 - lenc           # the last grasp where the belt had it at capture
+            if math.hypot(chosen["x"] - lx, chosen["y"] - ly) < self.s.replan_radius:
+                log.info("prefetch_disturbed", x=round(chosen["x"], 3), y=round(chosen["y"], 3))
+                return None
+        return dec
+
+    async def pick(self) -> PickResult:
+        """One pick cycle; raises driver errors (DeviceError) for the supervisor."""
+        phases: dict[str, float] = {}
+        cycle_t0 = self.clock.now()
+        dec = await self._take_prefetch()
+        cost = getattr(self.clock, "compute_time", lambda w: w)
+        if dec is not None:
+            # the computing overlapped the carry: charge only what the motion did not cover
+            overlap = max(0.0, self.clock.now() - dec.t_begin)
+            phases["charged"] = max(0.0, cost(dec.wall) - overlap)
+            phases["prefetched"] = 1.0
+        else:
+            dec = await self._decide(phases)
+            phases["charged"] = cost(dec.wall)
+        phases["compute_wall"] = dec.wall
+        await self._charge(phases["charged"])
+        if dec.bad is not None:
+            return dec.bad
+        plan, enc0, version = dec.plan, dec.enc0, dec.model_version
         choice = plan.choice
-        version = getattr(model, "version", None)
         if choice.index is None:
             return PickResult("nothing", choice.reason, phases=phases, plan=plan,
                               model_version=version, encoder_at_capture=enc0)
         h = dict(plan.chosen)
         score = None if choice.score is None else float(choice.score)
         res = PickResult("failure", "", handle=h, score=score, model_version=version,
-                         phases=phases, plan=plan, encoder_at_capture=enc0)
+                         phases=phases, plan=plan, encoder_at_capture=enc0,
+                         prefetched="prefetched" in phases)
         s = self.s
         here = await self.gantry.pose()
         yaw = gripper_yaw(h["angle"], here.yaw)
@@ -276,50 +375,89 @@ class Picker:
         # gantry z is the closed-tip height; at contact the tips (opening w)
         # sit at the handle height
         z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
-        # the grasp pose when the gantry would get there: out of travel is no attempt
-        at_safe = await self._tracked(h["x"], h["y"], s.safe_z, yaw, enc0, here)
-        grasp = await self._tracked(h["x"], h["y"], z_grip, yaw, enc0, at_safe)
+        # blend the descent into the approach only if the fingers will be open to
+        # open_w before it begins: already there, or the release opens them to
+        # open_w and has time enough (predicted at finger_speed, with a margin)
+        sensed = await self.gripper.opening()
+        releasing = self._opening is not None and not self._opening.done()
+        to_go = abs(sensed - open_w) / max(s.finger_speed, 1e-3)
+        approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, enc0, True)
+        fingers_open = s.blend > 0 and (
+            (not releasing and to_go <= 0.005 / max(s.finger_speed, 1e-3))
+            or (releasing and self._release_width == open_w and to_go + 0.1 <= t_zone))
+        if not fingers_open:
+            approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, False)
         reach = getattr(self.gantry, "reachable", None)
-        if reach is not None and not (reach(at_safe) and reach(grasp)):
+        if reach is not None and not all(reach(w.pose) for w in approach + descend):
             return PickResult("nothing", "out_of_reach", handle=h, score=score, phases=phases,
                               plan=plan, model_version=version, encoder_at_capture=enc0)
+        if fingers_open:
+            # one path: the descent flows out of the approach (the fingers are open)
+            motion = await self.gantry.queue(approach + descend, timeout=s.phase_timeout)
+            await self._timed(Phase.APPROACH, motion.wait(len(approach) - 1), phases)
+            await self._timed(Phase.DESCEND, motion.wait(), phases)
+        else:
+            async def go() -> None:
+                m = await self.gantry.queue(approach, timeout=s.phase_timeout)
+                try:
+                    async with asyncio.TaskGroup() as tg:   # the fingers open on the way
+                        tg.create_task(m.wait())
+                        tg.create_task(self._open(open_w))
+                except ExceptionGroup as eg:
+                    raise _first_error(eg) from None
 
-        async def approach():
-            # the fingers open while the gantry travels at the safe height
-            if here.z < s.safe_z - 1e-3:
-                await self._move(Pose(here.x, here.y, s.safe_z, here.yaw))
-            # a task group: if one fails the other is cancelled, none runs on unowned
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self._track(h["x"], h["y"], s.safe_z, yaw, enc0))
-                    tg.create_task(self._open(open_w))
-            except ExceptionGroup as eg:
-                raise _first_error(eg) from None
-            if s.approach_clearance > 0:
-                z_pre = max(z_grip, h["z"]) + s.approach_clearance
-                await self._track(h["x"], h["y"], min(z_pre, s.safe_z), yaw, enc0)
-
-        await self._timed(Phase.APPROACH, approach(), phases)
-        await self._timed(Phase.DESCEND, self._track(h["x"], h["y"], z_grip, yaw, enc0), phases)
+            await self._timed(Phase.APPROACH, go(), phases)
+            await self._timed(Phase.DESCEND, self._track(h["x"], h["y"], z_grip, yaw, enc0),
+                              phases)
         closed = await self._timed(Phase.CLOSE,
                                    self.gripper.set_opening(0.0, timeout=s.phase_timeout), phases)
+        grasped = await self.gantry.pose()
+        self._last_grasp = (grasped.x, grasped.y, await self.plc.belt_position())
         if closed < s.slip_opening:
             res.reason = "closed_on_nothing"
             await self._timed(Phase.LIFT, self._lift(), phases)
         else:
-            await self._timed(Phase.LIFT, self._lift(), phases)
-            w = await self._timed(Phase.VERIFY, self.gripper.opening(), phases)
-            if w < s.slip_opening:
-                res.reason = "slipped_in_lift"
-            else:
-                slipped = await self._timed(Phase.THROW, self._throw(), phases)
-                if slipped:
-                    res.reason = "slipped_in_throw"
-                else:
-                    res.verdict, res.reason = "success", "held_to_chute"
+            verdict = await self._carry(res, phases, closed)
+            res.verdict, res.reason = verdict
         phases["cycle"] = self.clock.now() - cycle_t0
-        phases["plan_wall"] = plan_wall
         return res
+
+    async def _charge(self, dt: float) -> None:
+        charge = getattr(self.clock, "charge", None)
+        if charge is not None and dt > 0:
+            await charge(dt)
+
+    async def _approach_path(self, h, here: Pose, yaw: float, z_grip: float, enc0: float,
+                             blend_descent: bool):
+        """(approach waypoints, descent waypoints), tracked: each target shifted by the
+        belt travel since capture plus the belt speed times its predicted arrival."""
+        from drivers.gantry.path import Waypoint, plan_path
+
+        s = self.s
+        fixed: list[tuple[Pose, float, bool]] = []          # (pose, blend, tracked)
+        if here.z < s.safe_z - 1e-3:
+            fixed.append((Pose(here.x, here.y, s.safe_z, here.yaw), s.blend, False))
+        fixed.append((Pose(h["x"], h["y"], s.safe_z, yaw), s.blend if blend_descent else 0.0,
+                      True))
+        if s.approach_clearance > 0:
+            z_pre = min(max(z_grip, h["z"]) + s.approach_clearance, s.safe_z)
+            fixed.append((Pose(h["x"], h["y"], z_pre, yaw), 0.0, True))
+        n_approach = len(fixed)
+        fixed.append((Pose(h["x"], h["y"], z_grip, yaw), 0.0, True))
+        travel = (await self.plc.belt_position()) - enc0
+        arrivals = [0.0] * len(fixed)
+        for _ in range(3):                  # predict where each target is when we get there
+            wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
+                                        if tracked else 0.0), p.y, p.z, p.yaw), b)
+                   for k, (p, b, tracked) in enumerate(fixed)]
+            path = plan_path(here, wps, self.limits)
+            arrivals = list(path.arrivals)
+            if self.belt_speed <= 0:
+                break
+        # when the descent begins (s from now): the last approach segment's start
+        # plus its own duration minus nothing (conservative: the zone ends it later)
+        descent = path.segments[n_approach]
+        return wps[:n_approach], wps[n_approach:], descent.t0
 
     async def _lift(self) -> None:
         p = await self.gantry.pose()
@@ -336,28 +474,74 @@ class Picker:
         if task is not None:
             await task
 
-    async def _throw(self) -> bool:
-        """Carry to the chute in one move, the opening sensor watched every
-        ``watch_period`` s on the way and once more at the chute; True if it
-        slipped. Released either way: the fingers are commanded open and the
+    def _out_of_view(self, p: Pose) -> bool:
+        v, m = self.s.view, self.s.view_margin
+        if v is None:
+            return False
+        x0, x1, y0, y1 = v
+        return p.x < x0 - m or p.x > x1 + m or p.y < y0 - m or p.y > y1 + m
+
+    async def _watch(self, motion, index: int, lowest: list[float]) -> None:
+        """Until waypoint ``index`` is reached: read the opening every ``watch_period``
+        s (``lowest[0]`` keeps the least) and start the next decision once the
+        gripper is out of the camera's view."""
+        while len(motion.reached) <= index and not motion.done():
+            lowest[0] = min(lowest[0], await self.gripper.opening())
+            if self._prefetch is None and self._out_of_view(await self.gantry.pose()):
+                self._start_prefetch()
+            await self.clock.sleep(self.s.watch_period)
+        await motion.wait(index)
+
+    async def _carry(self, res: PickResult, phases: dict[str, float],
+                     closed: float) -> tuple[str, str]:
+        """The lift flows into the carry to the chute (one path), the opening sensor
+        watched all the way: below ``slip_opening`` the object slipped (the path
+        just finishes). The next decision starts once the gripper has left the
+        camera's view. Released at the chute either way: the fingers open (to the
+        next handle's opening when it is known and wide enough to let go) and the
         gantry leaves after ``release_dwell`` s while they go on opening."""
-        cx, cy, cz = self.s.chute
+        from drivers.gantry.path import Waypoint
+
+        s = self.s
         p = await self.gantry.pose()
-        move = asyncio.ensure_future(self._move(Pose(cx, cy, max(cz, p.z), p.yaw)))
-        lowest = math.inf
+        lift = Pose(p.x, p.y, max(s.lift_height, p.z), p.yaw)
+        cx, cy, cz = s.chute
+        chute = self._clamp(Pose(cx, cy, max(cz, lift.z), p.yaw))
+        motion = await self.gantry.queue([Waypoint(lift, s.blend), chute],
+                                         timeout=s.phase_timeout)
+        lowest = [math.inf]
         try:
-            while not move.done():
-                lowest = min(lowest, await self.gripper.opening())
-                if lowest < self.s.slip_opening:
-                    break                   # slipped: the move just finishes
-                await self.clock.sleep(self.s.watch_period)
-            await move
+            await self._timed(Phase.LIFT, self._watch(motion, 0, lowest), phases)
+            w = await self._timed(Phase.VERIFY, self.gripper.opening(), phases)
+            in_lift = min(lowest[0], w) < s.slip_opening
+            await self._timed(Phase.THROW, self._watch(motion, 1, lowest), phases)
         finally:
-            if not move.done():             # an error above: do not leave it running
-                move.cancel()
-        lowest = min(lowest, await self.gripper.opening())
+            if not motion.done():           # an error above: do not leave it running
+                motion.cancel()
+        lowest[0] = min(lowest[0], await self.gripper.opening())
+        self._release(closed)
+        await self.clock.sleep(s.release_dwell)
+        self._start_prefetch()              # no view given: from the chute
+        if in_lift:
+            return "failure", "slipped_in_lift"
+        if lowest[0] < s.slip_opening:
+            return "failure", "slipped_in_throw"
+        return "success", "held_to_chute"
+
+    def _release(self, closed: float) -> None:
+        """Open the fingers at the chute: to the next handle's opening when the next
+        decision is made and it is wide enough to let the held object go, so the
+        next approach can descend without waiting for the fingers; else wide open."""
+        width = self.geometry.max_opening
+        nxt = self._prefetch
+        if nxt is not None and nxt.done() and not nxt.cancelled() and nxt.exception() is None:
+            dec = nxt.result()
+            chosen = None if dec.plan is None else dec.plan.chosen
+            if chosen is not None:
+                w = min(chosen["opening"] + chosen["extra"], self.geometry.max_opening)
+                if w >= closed + 0.03:
+                    width = w
+        self._release_width = width
         self._opening = asyncio.ensure_future(
-            self.gripper.set_opening(self.geometry.max_opening, timeout=self.s.phase_timeout))
+            self.gripper.set_opening(width, timeout=self.s.phase_timeout))
         self._opening.add_done_callback(_log_release_error)
-        await self.clock.sleep(self.s.release_dwell)
-        return lowest < self.s.slip_opening

@@ -333,11 +333,15 @@ class Supervisor:
                                    FeatureConfig(use_unknown=p.use_unknown),
                                    n_sample=p.n_sample, n_angles=p.n_angles, low=p.low_score,
                                    p_low=p.p_low, low_rel=p.low_score_rel)
+        from zenpickd.perception.grid import Grid
+
         settings = PickSettings(
             safe_z=cfg.gantry.safe_z, approach_clearance=p.approach_clearance,
             lift_height=p.lift_height, chute=tuple(cfg.gantry.chute),
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
-            release_dwell=p.release_dwell)
+            release_dwell=p.release_dwell, blend=p.blend, prefetch=p.prefetch,
+            view=Grid(**cfg.grid.model_dump()).extent, max_frame_age=p.max_frame_age,
+            replan_radius=p.replan_radius, finger_speed=p.finger_speed)
         from zenpickd.perception.frames import FrameLimits
 
         f = cfg.frames

@@ -213,10 +213,12 @@ def build_devices(cfg: Config) -> Devices:
     if world is not None and all(d.backend == "sim" for d in kinds.values()):
         from drivers.sim.lockstep import SimClock
 
-        clock = SimClock(world)  # lockstep: the world moves when awaited
+        # lockstep: the world moves when awaited; computing is charged on it
+        clock = SimClock(world, compute_latency=cfg.sim.compute_latency)
     elif world is not None:
         emulators = start_emulators(cfg, world, options)  # the world runs in wall time
-    args = {"world": world, "limits": limits_of(cfg), "clock": clock, "travel": travel_of(cfg)}
+    args = {"world": world, "limits": limits_of(cfg), "clock": clock, "travel": travel_of(cfg),
+            "frame_rate": cfg.sim.camera_fps}
     built = {}
     try:
         for kind, dev in kinds.items():

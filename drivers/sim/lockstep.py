@@ -60,13 +60,30 @@ async def advance(world, dt: float) -> None:
 
 
 class SimClock:
-    """``drivers.clock.Clock`` on simulated time: ``await sleep(dt)`` steps the world."""
+    """``drivers.clock.Clock`` on simulated time: ``await sleep(dt)`` steps the world.
 
-    def __init__(self, world) -> None:
+    The world does not move while the daemon computes (a capture, a plan), so
+    ``charge(dt)`` lets that time pass on the sim clock as it would on a cell:
+    the measured wall time, or ``compute_latency`` s when one is configured
+    (a machine-independent figure; never zero: 0 charges what was measured).
+    ``charged`` sums what was charged."""
+
+    def __init__(self, world, compute_latency: float | None = None) -> None:
         self.world = world
+        if compute_latency is not None and not compute_latency >= 0:
+            raise ValueError(f"compute_latency must be >= 0 s, got {compute_latency}")
+        self.compute_latency = compute_latency or None
+        self.charged = 0.0
 
     def now(self) -> float:
         return self.world.t
 
     async def sleep(self, dt: float) -> None:
         await advance(self.world, dt)
+
+    def compute_time(self, measured: float) -> float:
+        return self.compute_latency if self.compute_latency is not None else max(0.0, measured)
+
+    async def charge(self, dt: float) -> None:
+        self.charged += max(0.0, dt)
+        await advance(self.world, max(0.0, dt))

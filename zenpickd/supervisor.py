@@ -51,6 +51,8 @@ class StartupError(Exception):
 #: Request -> control method name (``zenpickctl`` subcommands map 1:1).
 METHODS = ("status", "start", "stop", "pause", "resume", "calibrate", "home", "estop_reset",
            "model", "mode")
+#: Methods that change nothing (not logged with their caller, unlike the others).
+READ_ONLY = ("status", "model")
 
 
 class Supervisor:
@@ -99,9 +101,10 @@ class Supervisor:
         self._perception_pool = ThreadPoolExecutor(1, thread_name_prefix="perception")
         self._store_pool = ThreadPoolExecutor(1, thread_name_prefix="store")
         self._tasks: list[asyncio.Task] = []
-        self.control = ControlServer(cfg.socket_path, cfg.control.mode)
+        self.control = ControlServer(cfg.socket_path, cfg.control)
         for name in METHODS:
-            self.control.register(name, getattr(self, f"rpc_{name}"))
+            self.control.register(name, getattr(self, f"rpc_{name}"),
+                                  changes=name not in READ_ONLY)
 
     # -- compatibility views ---------------------------------------------------------
     @property
@@ -165,7 +168,7 @@ class Supervisor:
             raise StartupError(f"attempt store {cfg.db_path}: {err}") from None
         try:
             await self.control.start()
-        except OSError as err:
+        except (OSError, ValueError) as err:       # ValueError: a path AF_UNIX cannot take
             raise StartupError(f"control socket {cfg.socket_path}: {err}") from None
 
     def request_stop(self, why: str = "request") -> None:
@@ -386,9 +389,9 @@ class Supervisor:
             self._picking.stop_requested = True
             self._picking.wake()
             await asyncio.wait({self._job_task}, timeout=10.0)
+        await self._cancel_job()        # any other job: halted and ended while it still owns
         if self.state.machine is not Machine.STOPPING:
             self.state.apply("shutdown")
-        await self._cancel_job()
         # cancel again until they end: Python 3.11's wait_for can swallow a cancel
         # that arrives as the awaited call completes (a monitor would keep polling)
         pending = set(self._tasks)
@@ -628,6 +631,8 @@ class Supervisor:
             "loop_lag_s": round(self.loop_health.lag, 4), "drivers": drivers,
             "disk": None if self.disk is None else {"free_bytes": self.disk.free,
                                                     "warning": self.disk.warning},
+            "control": {"connections": self.control.connections,
+                        "refused": dict(self.control.counts)},
         }
 
     async def rpc_start(self) -> dict:

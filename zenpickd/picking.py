@@ -227,8 +227,10 @@ class Picker:
         t0 = self.clock.now()
         try:
             # the drivers enforce phase_timeout on their own clock; this wall
-            # bound only catches a driver that does not return at all
-            return await asyncio.wait_for(coro, timeout=self.s.phase_timeout * 20 + 30)
+            # bound only catches a driver that does not return at all. In this task,
+            # not wait_for's: a cancel that meets the phase's own error loses neither
+            async with asyncio.timeout(self.s.phase_timeout * 20 + 30):
+                return await coro
         except TimeoutError:
             raise PhaseTimeout(phase, self.s.phase_timeout) from None
         finally:
@@ -307,9 +309,18 @@ class Picker:
             loop.run_in_executor(self.executor, self.planner.plan, depth, model, self.rng),
             phases)
         phases["plan_wall"] = time.perf_counter() - w1
+        unknown = getattr(plan, "unknown", None)
+        if self.frame_limits is not None and unknown is not None:
+            from zenpickd.perception.frames import heightmap_check
+
+            why = heightmap_check(unknown, self.frame_limits)
+            if why:
+                bad = PickResult("nothing", f"bad_frame: {why}", phases=phases,
+                                 encoder_at_capture=enc0, bad_frame=True)
+                return _Decision(None, enc0, t_frame, time.perf_counter() - w0, t_begin,
+                                 None, bad)
         return _Decision(plan, enc0, t_frame, time.perf_counter() - w0, t_begin,
                          getattr(model, "version", None))
-
     def _start_prefetch(self) -> None:
         if self.s.prefetch and self._prefetch is None:
             self._prefetch = asyncio.ensure_future(self._decide({}))

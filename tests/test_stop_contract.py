@@ -185,11 +185,16 @@ def _record_world(world) -> list:
     """Wrap the pybullet world's motion entry points to record what reaches them."""
     log: list = []
     g = world.gantry
-    cmd, grip, belt = g.command, world.set_gripper_opening, world.set_belt_speed
+    cmd, path = g.command, g.command_plan
+    grip, belt = world.set_gripper_opening, world.set_belt_speed
 
     def command(target, speed=1.0):
         log.append(("gantry", dict(target), MOTION_OWNER.get()))
         return cmd(target, speed)
+
+    def command_plan(plan):
+        log.append(("gantry_path", plan.arrivals, MOTION_OWNER.get()))
+        return path(plan)
 
     def set_gripper_opening(w):
         log.append(("gripper", w, MOTION_OWNER.get()))
@@ -200,8 +205,8 @@ def _record_world(world) -> list:
             log.append(("belt", v, MOTION_OWNER.get()))
         return belt(v)
 
-    g.command, world.set_gripper_opening, world.set_belt_speed = (command, set_gripper_opening,
-                                                                  set_belt_speed)
+    g.command, g.command_plan = command, command_plan
+    world.set_gripper_opening, world.set_belt_speed = set_gripper_opening, set_belt_speed
     return log
 
 
@@ -235,12 +240,15 @@ def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
         sup.state.listeners.append(
             lambda t: seen.append(len(log)) if t.request == "fault" else None)
         loop = asyncio.get_running_loop()
-        sup.picker.on_phase.append(lambda p: p is phase and not seen and loop.create_task(
-            sup.safe_stop(f"injected in {p.value}")))
+        stops: list[asyncio.Task] = []
+        sup.picker.on_phase.append(lambda p: p is phase and not stops and stops.append(
+            loop.create_task(sup.safe_stop(f"injected in {p.value}"))))
         await sup.rpc_start()
         # a pick that never reaches the phase (nothing held) just goes on to the next
         await _until(lambda: seen, f"a fault in {phase.value}", 150)
         await _until(lambda: sup._job_task is None, "the job to end")
+        # the halt lands at the end of the world step in flight (the lockstep's grain)
+        await stops[0]
         n = seen[0]
         with world.lock:
             pose = dict(world.gantry.position)

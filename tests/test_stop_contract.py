@@ -185,11 +185,16 @@ def _record_world(world) -> list:
     """Wrap the pybullet world's motion entry points to record what reaches them."""
     log: list = []
     g = world.gantry
-    cmd, grip, belt = g.command, world.set_gripper_opening, world.set_belt_speed
+    cmd, path = g.command, g.command_plan
+    grip, belt = world.set_gripper_opening, world.set_belt_speed
 
     def command(target, speed=1.0):
         log.append(("gantry", dict(target), MOTION_OWNER.get()))
         return cmd(target, speed)
+
+    def command_plan(plan):
+        log.append(("gantry_path", plan.arrivals, MOTION_OWNER.get()))
+        return path(plan)
 
     def set_gripper_opening(w):
         log.append(("gripper", w, MOTION_OWNER.get()))
@@ -200,8 +205,8 @@ def _record_world(world) -> list:
             log.append(("belt", v, MOTION_OWNER.get()))
         return belt(v)
 
-    g.command, world.set_gripper_opening, world.set_belt_speed = (command, set_gripper_opening,
-                                                                  set_belt_speed)
+    g.command, g.command_plan = command, command_plan
+    world.set_gripper_opening, world.set_belt_speed = set_gripper_opening, set_belt_speed
     return log
 
 

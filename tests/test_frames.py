@@ -83,8 +83,10 @@ def test_the_daemon_stores_nothing_from_bad_frames_and_faults_after_a_run_of_the
             assert world.belt_position == belt0       # never advanced unseen
         n = await sup.in_store(sup.store.count)
         assert n == 0
-        # a good frame again: reset, and attempts are stored
+        # a good frame again: reset (once the faulted job has ended; before, start is
+        # refused with "try again"), and attempts are stored
         world._depth[:] = 2.0
+        await _until(lambda: sup._job_task is None, "the faulted job to end")
         await sup.rpc_start()
         await _until(lambda: sup.stats.picks >= 2, "picks from good frames")
         assert sup.stats.bad_frames_in_a_row == 0

@@ -169,28 +169,25 @@ def test_cascade_options_are_checked():
         Planner(cam.calibration(), GRID, GRIPPER, cascade=True, cascade_top=0)
 
 
-def test_picking_config_and_the_experiment_build_a_cascade_planner(tmp_path):
-    """[picking] cascade / cascade_top reach the planner the comparison tool builds."""
-    import sys
+def test_picking_config_builds_the_daemons_cascade_planner(tmp_path):
+    """[picking] cascade / cascade_top reach the planner the daemon builds."""
     from pathlib import Path
-    from types import SimpleNamespace
 
+    from drivers.gripper.geometry import FingerGeometry
     from zenpickd import config as cfgmod
+    from zenpickd.supervisor import planner_from_config
 
     root = Path(__file__).resolve().parents[1]
-    sys.path.insert(0, str(root))
-    from tools.cascade_curve import make_planner
-
     cfg = cfgmod.load(root / "config" / "sim.toml",
                       {"picking": {"cascade": True, "cascade_top": 120},
                        "cell": {"state_dir": str(tmp_path)}})
     assert cfg.picking.cascade and cfg.picking.cascade_top == 120
-    from drivers.gripper.geometry import FingerGeometry
-
-    sup = SimpleNamespace(cfg=cfg, calibration=oblique_camera().calibration(),
-                          geometry=FingerGeometry(**cfg.gripper_geometry.model_dump()))
-    pl = make_planner(sup)
+    geometry = FingerGeometry(**cfg.gripper_geometry.model_dump())
+    calib = oblique_camera().calibration()
+    pl = planner_from_config(cfg, calib, geometry)
     assert pl.cascade and pl.cascade_top == 120
+    off = cfgmod.load(root / "config" / "sim.toml", {"cell": {"state_dir": str(tmp_path)}})
+    assert not planner_from_config(off, calib, geometry).cascade   # default: the sample
     with pytest.raises(Exception, match="cascade_top"):
         cfgmod.load(root / "config" / "sim.toml", {"picking": {"cascade_top": 0}})
 

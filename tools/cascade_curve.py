@@ -12,9 +12,8 @@ stage 1 (before the first model) is the same code in both.
 Per seed the daemon first calibrates itself once (a run of one pick); both
 arms then start from that calibration file, so both start picking on the
 same world at the same moment. The ``sampled`` arm runs the daemon exactly
-as configured; the ``cascade`` arm builds the planner here from
-``[picking]`` (the daemon's wiring does not pass the cascade options yet).
-``--set picking.cascade_top=...`` works.
+as configured; the ``cascade`` arm sets ``picking.cascade = true``
+(``--set picking.cascade_top=...`` works).
 
 Writes ``DIR/seed<k>/<arm>.csv`` (as learning_curve.py), prints a table of
 success per block of 25 attempts (opening sensor), by seed and the mean over
@@ -47,24 +46,8 @@ ARMS = {"sampled": {"picking": {"cascade": False}}, "cascade": {"picking": {"cas
 SCHEDULE = {"learning": {"schedule": "interval", "interval": 10.0, "lockstep": True}}
 
 
-def make_planner(sup):
-    """The planner the daemon builds, with ``[picking]``'s cascade options."""
-    from zenpickd.gripper import GripperModel
-    from zenpickd.perception.features import FeatureConfig
-    from zenpickd.perception.grid import Grid
-    from zenpickd.perception.pipeline import Planner
-
-    cfg, p = sup.cfg, sup.cfg.picking
-    grid = Grid(**cfg.grid.model_dump())
-    return Planner(sup.calibration, grid, GripperModel(sup.geometry, cell=grid.cell),
-                   FeatureConfig(use_unknown=p.use_unknown), n_sample=p.n_sample,
-                   n_angles=p.n_angles, low=p.low_score, p_low=p.p_low,
-                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top)
-
-
-def run(state: Path, ov: dict, scorer: ex.Scorer, calibration: Path, planner: bool):
-    """``experiment.run``, with this tool's planner if ``planner``; returns the
-    Supervisor."""
+def run(state: Path, ov: dict, scorer: ex.Scorer, calibration: Path):
+    """``experiment.run`` from ``calibration``; returns the Supervisor."""
     from zenpickd import logs
     from zenpickd.supervisor import Supervisor
 
@@ -74,7 +57,7 @@ def run(state: Path, ov: dict, scorer: ex.Scorer, calibration: Path, planner: bo
     cfg = ex.cfgmod.load(ex.SIM, ov)
     fh = open(state / "zenpickd.log", "a", buffering=1)  # noqa: SIM115
     logs.configure(cfg.log_level, json=True, stream=fh)
-    sup = Supervisor(cfg, make_planner=make_planner if planner else None)
+    sup = Supervisor(cfg)
     sup.trainer_stderr = fh
     sup.observers.append(scorer)
 
@@ -195,7 +178,7 @@ def main(argv=None) -> int:
                 state = d / "calibrate"
                 ov = ex.overrides(state, seed, ex.cfgmod.merge(
                     {"cell": {"max_picks": 1, "mode": "continuous"}}, extra))
-                run(state, ov, ex.Scorer(), calib, planner=False)
+                run(state, ov, ex.Scorer(), calib)
                 if not (state / "calibration.json").exists():
                     print(f"seed {seed}: the daemon did not calibrate (see {state})")
                     return 1
@@ -209,7 +192,7 @@ def main(argv=None) -> int:
                                     extra), SCHEDULE), ARMS[arm]))
                 scorer = ex.Scorer()
                 t0 = time.perf_counter()
-                sup = run(state, ov, scorer, calib, planner=arm == "cascade")
+                sup = run(state, ov, scorer, calib)
                 ex.write_csv(scorer.rows, d / f"{arm}.csv")
                 lab = np.array([r.verdict_sensor for r in scorer.rows], float)
                 print(f"seed {seed} {arm:<8} attempts {lab.size:>4}  success "

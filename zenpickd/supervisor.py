@@ -326,22 +326,12 @@ class Supervisor:
                 f" cell) is in the camera's view; fix [grid] or the camera")
 
     def _make_planner(self) -> None:
-        from zenpickd.gripper import GripperModel
-        from zenpickd.perception.features import FeatureConfig
-        from zenpickd.perception.grid import Grid
-        from zenpickd.perception.pipeline import Planner
-
         cfg, p = self.cfg, self.cfg.picking
         self.geometry = FingerGeometry(**cfg.gripper_geometry.model_dump())
         if self._make_planner_fn is not None:
             self.planner = self._make_planner_fn(self)
         else:
-            grid = Grid(**cfg.grid.model_dump())
-            gm = GripperModel(self.geometry, cell=grid.cell)
-            self.planner = Planner(self.calibration, grid, gm,
-                                   FeatureConfig(use_unknown=p.use_unknown),
-                                   n_sample=p.n_sample, n_angles=p.n_angles, low=p.low_score,
-                                   p_low=p.p_low, low_rel=p.low_score_rel)
+            self.planner = planner_from_config(cfg, self.calibration, self.geometry)
         from zenpickd.perception.grid import Grid
 
         settings = PickSettings(
@@ -856,3 +846,19 @@ class Supervisor:
             await asyncio.sleep(0.5)
             sys.stderr.write("\r" + self._status_line().ljust(78))
             sys.stderr.flush()
+
+
+def planner_from_config(cfg, calibration, geometry):
+    """The daemon's Planner from ``[grid]`` and ``[picking]`` (``geometry``: the
+    fingers' FingerGeometry, ``calibration``: the camera's)."""
+    from zenpickd.gripper import GripperModel
+    from zenpickd.perception.features import FeatureConfig
+    from zenpickd.perception.grid import Grid
+    from zenpickd.perception.pipeline import Planner
+
+    p = cfg.picking
+    grid = Grid(**cfg.grid.model_dump())
+    return Planner(calibration, grid, GripperModel(geometry, cell=grid.cell),
+                   FeatureConfig(use_unknown=p.use_unknown), n_sample=p.n_sample,
+                   n_angles=p.n_angles, low=p.low_score, p_low=p.p_low,
+                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top)

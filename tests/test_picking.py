@@ -131,3 +131,38 @@ def test_move_time_matches_the_trapezoid():
     assert move_time(Pose(0, 0, 0), Pose(1, 0, 0), lim) == pytest.approx(0.7)
     # 0.1 m: triangular, 2 sqrt(d / a)
     assert move_time(Pose(0, 0, 0), Pose(0, 0.1, 0), lim) == pytest.approx(2 * math.sqrt(0.01))
+
+
+def test_a_readback_past_the_yaw_travel_by_rounding_faults_no_move():
+    """A drive reads back a commanded yaw of -pi as a hair beyond it (encoder
+    counts): the lift and the carry keep the yaw they read, clamped into travel,
+    instead of a refused move (a fault) with the object held."""
+    from drivers.gantry.base import Travel
+
+    class RoundingGantry(SimGantry):
+        async def pose(self):
+            p = await super().pose()
+            return Pose(p.x, p.y, p.z, p.yaw * (1 + 1e-8))
+
+    w = World(seed=1, objects=EMPTY)
+    body = w.add_object(BOX, (0.5, 0.5, 0.031))
+    w.step(0.5)
+
+    async def main():
+        picker = _picker(w, None)
+        picker.gantry = RoundingGantry(w, MotionLimits(), Travel.of(
+            {"x": (-0.2, 1.8), "y": (-0.2, 1.8), "z": (0.0, 1.0), "yaw": (-math.pi, math.pi)}))
+        await _up(picker)
+        here = await picker.gantry.pose()
+        await picker.gantry.move_to(Pose(here.x, here.y, here.z, -3.0))
+        x0 = w.object_pose(body)[0][0]
+        # closing along x: the nearest yaw to -3.0 rad is -pi, at the travel's edge
+        h = {**_across(x0, 0.5), "angle": 0.0, "opening": 0.13, "extra": 0.02}
+        picker.planner = FixedPlanner(_planner(w), h)
+        res = await picker.pick()
+        await picker.settle_release()
+        return res
+
+    res = asyncio.run(main())
+    assert res.attempted and res.reason != "", res
+    assert res.handle["angle"] == 0.0

@@ -220,13 +220,16 @@ class Picker:
         return await self._move(self._clamp(target))
 
     def _clamp(self, p: Pose) -> Pose:
+        """``p`` inside the gantry's travel: a tracked target drifting out (logged),
+        or a pose built from a readback a hair past a limit (encoder rounding)."""
         tr = getattr(self.gantry, "travel", None)
         if tr is None or tr.contains(p):
             return p
         v = [min(max(c, lo), hi) for c, (lo, hi) in
              zip(p.as_tuple(), (tr.x, tr.y, tr.z, tr.yaw), strict=True)]
-        log.warning("tracked_target_clamped", target=[round(c, 4) for c in p.as_tuple()],
-                    clamped=[round(c, 4) for c in v])
+        if max(abs(a - b) for a, b in zip(v, p.as_tuple(), strict=True)) > 1e-4:
+            log.warning("tracked_target_clamped", target=[round(c, 4) for c in p.as_tuple()],
+                        clamped=[round(c, 4) for c in v])
         return Pose(*v)
 
     def abort(self) -> None:
@@ -297,7 +300,7 @@ class Picker:
         async def approach():
             # the fingers open while the gantry travels at the safe height
             if here.z < s.safe_z - 1e-3:
-                await self._move(Pose(here.x, here.y, s.safe_z, here.yaw))
+                await self._move(self._clamp(Pose(here.x, here.y, s.safe_z, here.yaw)))
             # a task group: if one fails the other is cancelled, none runs on unowned
             try:
                 async with asyncio.TaskGroup() as tg:
@@ -333,7 +336,7 @@ class Picker:
 
     async def _lift(self) -> None:
         p = await self.gantry.pose()
-        await self._move(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw))
+        await self._move(self._clamp(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw)))
 
     async def _open(self, opening: float) -> float:
         """Set the opening, after any release still in progress."""
@@ -353,7 +356,7 @@ class Picker:
         gantry leaves after ``release_dwell`` s while they go on opening."""
         cx, cy, cz = self.s.chute
         p = await self.gantry.pose()
-        move = asyncio.ensure_future(self._move(Pose(cx, cy, max(cz, p.z), p.yaw)))
+        move = asyncio.ensure_future(self._move(self._clamp(Pose(cx, cy, max(cz, p.z), p.yaw))))
         lowest = math.inf
         try:
             while not move.done():

@@ -259,13 +259,16 @@ class Picker:
         return await self._move(self._clamp(target))
 
     def _clamp(self, p: Pose) -> Pose:
+        """``p`` inside the gantry's travel: a tracked target drifting out (logged),
+        or a pose built from a readback a hair past a limit (encoder rounding)."""
         tr = getattr(self.gantry, "travel", None)
         if tr is None or tr.contains(p):
             return p
         v = [min(max(c, lo), hi) for c, (lo, hi) in
              zip(p.as_tuple(), (tr.x, tr.y, tr.z, tr.yaw), strict=True)]
-        log.warning("tracked_target_clamped", target=[round(c, 4) for c in p.as_tuple()],
-                    clamped=[round(c, 4) for c in v])
+        if max(abs(a - b) for a, b in zip(v, p.as_tuple(), strict=True)) > 1e-4:
+            log.warning("tracked_target_clamped", target=[round(c, 4) for c in p.as_tuple()],
+                        clamped=[round(c, 4) for c in v])
         return Pose(*v)
 
     def abort(self) -> None:
@@ -447,7 +450,7 @@ class Picker:
         s = self.s
         fixed: list[tuple[Pose, float, bool]] = []          # (pose, blend, tracked)
         if here.z < s.safe_z - 1e-3:
-            fixed.append((Pose(here.x, here.y, s.safe_z, here.yaw), s.blend, False))
+            fixed.append((self._clamp(Pose(here.x, here.y, s.safe_z, here.yaw)), s.blend, False))
         fixed.append((Pose(h["x"], h["y"], s.safe_z, yaw), s.blend if blend_descent else 0.0,
                       True))
         if s.approach_clearance > 0:
@@ -458,8 +461,8 @@ class Picker:
         travel = (await self.plc.belt_position()) - enc0
         arrivals = [0.0] * len(fixed)
         for _ in range(3):                  # predict where each target is when we get there
-            wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
-                                        if tracked else 0.0), p.y, p.z, p.yaw), b)
+            wps = [Waypoint(self._clamp(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
+                                                    if tracked else 0.0), p.y, p.z, p.yaw)), b)
                    for k, (p, b, tracked) in enumerate(fixed)]
             path = plan_path(here, wps, self.limits)
             arrivals = list(path.arrivals)
@@ -472,7 +475,7 @@ class Picker:
 
     async def _lift(self) -> None:
         p = await self.gantry.pose()
-        await self._move(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw))
+        await self._move(self._clamp(Pose(p.x, p.y, max(self.s.lift_height, p.z), p.yaw)))
 
     async def _open(self, opening: float) -> float:
         """Set the opening, after any release still in progress."""
@@ -515,7 +518,7 @@ class Picker:
 
         s = self.s
         p = await self.gantry.pose()
-        lift = Pose(p.x, p.y, max(s.lift_height, p.z), p.yaw)
+        lift = self._clamp(Pose(p.x, p.y, max(s.lift_height, p.z), p.yaw))
         cx, cy, cz = s.chute
         chute = self._clamp(Pose(cx, cy, max(cz, lift.z), p.yaw))
         motion = await self.gantry.queue([Waypoint(lift, s.blend), chute],

@@ -46,14 +46,20 @@ and settings: ``drivers/emulators/grbl_firmware.py``; the G-code subset:
 - **Alarm lock** (IM "[MSG:'$H'|'$X' to unlock]"): at power-up with homing on
   (1.1h ``HOMING_INIT_LOCK``; grblHAL ``$22`` bit 2) and after any alarm; only
   ``$H`` or ``$X`` leave it.
-- **Motion**: G0/G1 blocks run as straight lines at the programmed feed (G0:
-  the rapid rate) limited per axis by ``$11x`` and ``$12x`` (planner.c
-  ``limit_value_by_axis_maximum``), each block rest to rest (no junction
-  blending); 15 usable planner blocks on 1.1h, a full planner delays the
-  ``ok``. Targets are rounded to whole steps (``$10x``).
-- **Feed hold** (protocol.c): ``!`` in Run decelerates along the path at the
-  block's acceleration (``Hold:1``), then ``Hold:0``; ``~`` resumes. In Idle
-  ``Hold:0`` at once; in Jog it cancels the jog.
+- **Motion** (planner.c, stepper.c; ``drivers/emulators/grbl_planner.py``):
+  G0/G1 and jog blocks run as straight lines at the programmed feed (G0: the
+  rapid rate) limited per axis by ``$11x`` and ``$12x`` (planner.c
+  ``limit_value_by_axis_maximum``), with GRBL's look-ahead: consecutive blocks
+  pass their junctions at the speed the junction deviation ``$11`` allows
+  (``plan_buffer_line``), planned backward to rest at the newest block and
+  forward from the running one (``planner_recalculate``); a block that reaches
+  an empty planner starts from rest; ``$11`` = 0 stops at every corner (exact
+  stop), a straight continuation never. 15 usable planner blocks on 1.1h, a
+  full planner delays the ``ok`` (and stops the RX ring draining). Targets are
+  rounded to whole steps (``$10x``).
+- **Feed hold** (protocol.c, stepper.c): ``!`` in Run decelerates along the
+  path at the blocks' acceleration (``Hold:1``), then ``Hold:0``; ``~`` resumes
+  from rest. In Idle ``Hold:0`` at once; in Jog it cancels the jog.
 - **Soft reset** 0x18 (motion_control.c ``mc_reset``, main.c): in Run, Jog or
   ``Hold:1`` ALARM:3, during homing ALARM:6 (the axes stop at once, homing is
   lost); otherwise the position is kept. The planner, RX ring and parser are
@@ -63,7 +69,7 @@ and settings: ``drivers/emulators/grbl_firmware.py``; the G-code subset:
   ``Bf`` (``$10`` bit 1), ``FS``, ``WCO`` in the first report after a reset
   and every 10 (idle) / 30 (busy) reports, ``Ov`` likewise (10 / 20).
 
-Not modelled: junction deviation, arcs, probing, coordinate-system commands,
+Not modelled: arcs, probing, coordinate-system commands,
 M codes, overrides, safety door, check mode ``$C``, sleep, startup lines.
 ``watchdog`` (s, 0 = off) is **not** GRBL: a host-silence feed hold some
 cells add outside the controller (docs/protocols/serial-gantry.md).
@@ -71,8 +77,9 @@ cells add outside the controller (docs/protocols/serial-gantry.md).
 For the stop-contract tests every received line is kept in ``received``
 (``Received``: monotonic time its end arrived, text, whether it is motion:
 G0/G1/G2/G3, ``$H``, ``$J=``) and every real-time byte in ``realtime``
-(time, byte). Faults for tests: ``silent``, ``garbage()``,
-``truncate_next_status``, ``alarm(code)``.
+(time, byte); ``rx_high`` is the RX ring's high-water mark (bytes) and
+``planner.junctions`` the path speed at every block end run. Faults for
+tests: ``silent``, ``garbage()``, ``truncate_next_status``, ``alarm(code)``.
 """
 
 from __future__ import annotations
@@ -87,7 +94,7 @@ import time
 import tty
 from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from drivers.emulators.backends import AxisBackend
 from drivers.emulators.grbl_firmware import (
@@ -103,7 +110,8 @@ from drivers.emulators.grbl_firmware import (
     format_value,
 )
 from drivers.emulators.grbl_gcode import Block, Modal, parse
-from drivers.gantry.base import MotionLimits
+from drivers.emulators.grbl_planner import Planner
+from drivers.gantry.base import AXES, MotionLimits
 
 log = logging.getLogger("drivers.emulators.grbl")
 
@@ -134,14 +142,37 @@ def is_motion(line: str) -> bool:
 
 @dataclass
 class _Move:
-    """A planned block: machine target (wire units) and path feed (mm/min)."""
+    """A line for the planner: machine target (wire units) and path feed (mm/min)."""
 
     target: list[float]
     feed: float
     rapid: bool = False
     jog: bool = False
-    accel: float = 0.0          # path acceleration while it runs (wire units/s^2)
-    unit: list[float] = field(default_factory=list)
+
+
+class _PlannerRun:
+    """The planner's execution as the world gantry's plan (``GantryModel.command_plan``):
+    the world's stepping calls ``at(t)`` with its own time, which runs the planner."""
+
+    def __init__(self, emu: GrblEmulator) -> None:
+        self.emu, self._t = emu, 0.0
+
+    @property
+    def duration(self) -> float:
+        return math.inf if self.emu.planner.busy else self._t
+
+    def at(self, t: float) -> tuple[dict[str, float], dict[str, float]]:
+        emu = self.emu
+        if t > self._t:
+            emu.planner.advance(t - self._t)
+            self._t = t
+        pos: dict[str, float] = {}
+        vel = dict.fromkeys(AXES, 0.0)
+        for ax, m, v in zip(emu.fw.axes, emu.planner.here, emu.planner.velocity(),
+                            strict=True):
+            pos[ax] = emu._world(ax, m)
+            vel[ax] = emu._dir[ax] * v / SCALE[ax]
+        return pos, vel
 
 
 class GrblEmulator:
@@ -192,8 +223,10 @@ class GrblEmulator:
         self._line_flags = ""
         self._task: Iterator[Wait] | None = None
         self._wait: Wait | None = None
-        self._queue: deque[_Move] = deque()
-        self._current: _Move | None = None
+        self.planner = Planner(self.fw.n_axes, self.fw.planner_blocks)
+        """The look-ahead planner (``drivers.emulators.grbl_planner``)."""
+        self.rx_high = 0
+        """The most bytes the RX ring ever held."""
         self._hold = ""             # "" | "decel" | "done"
         self._jog_cancel = False
         self._soft_alarm = False
@@ -337,6 +370,7 @@ class GrblEmulator:
             self.rx_dropped += 1
             return
         self._ring.append(b)
+        self.rx_high = max(self.rx_high, len(self._ring))
         if b in (0x0A, 0x0D):
             if self._rx_acc.strip():
                 text = self._rx_acc.decode("latin-1")
@@ -390,8 +424,6 @@ class GrblEmulator:
         self._welcome()
 
     def _reinit(self) -> None:
-        self._queue.clear()
-        self._current = None
         self._hold = ""
         self._jog_cancel = self._soft_alarm = False
         self._report_pending = self._hold_pending = self._start_pending = False
@@ -401,11 +433,11 @@ class GrblEmulator:
         self._wco_counter = self._ovr_counter = 0
         self.modal = Modal()
         self._parser_pos = self._mpos()
+        self.planner.clear(self._parser_pos)
 
     def _alarm(self, code: int, critical: bool = False) -> None:
         self.state = "Alarm"
-        self._queue.clear()
-        self._current = None
+        self.planner.clear(self._mpos())
         self._hold = ""
         if code in LOST_POSITION:
             self._homed = set()
@@ -650,17 +682,23 @@ class GrblEmulator:
     def _plan(self, move: _Move) -> Iterator[Wait]:
         """mc_line: wait for room in the planner, queue, answer ok."""
         def room() -> bool:
-            return len(self._queue) + (self._current is not None) < self.fw.planner_blocks
+            return not self.planner.full
         if not room():
             yield room
-        self._queue.append(move)
-        if self.state == "Idle":
-            self.state = "Jog" if move.jog else "Run"
+        p, was_busy = self.planner, self.planner.busy
+        rates = [self._axis(ax)[0] for ax in self.fw.axes]
+        accels = [self._axis(ax)[1] for ax in self.fw.axes]
+        if p.add(move.target, move.feed, move.rapid, move.jog, rates, accels,
+                 self.settings[11]):
+            if self.state == "Idle":
+                self.state = "Jog" if move.jog else "Run"
+            if not was_busy and not self._hold:
+                self.world.gantry.command_plan(_PlannerRun(self))
         self._send("ok")
 
     def _dwell(self, seconds: float) -> Iterator[Wait]:
         """mc_dwell: protocol_buffer_synchronize, then the delay."""
-        yield lambda: not self._queue and self._current is None and self.state != "Run"
+        yield lambda: not self.planner.blocks and self.state != "Run"
         t_end = time.monotonic() + seconds
         yield lambda: time.monotonic() >= t_end
         self._send("ok")
@@ -719,6 +757,7 @@ class GrblEmulator:
                 self._ref_m[ax] = -self.settings[130 + i] if mask >> i & 1 else 0.0
                 self._homed.add(ax)
         self._parser_pos = self._mpos()
+        self.planner.clear(self._parser_pos)        # plan_sync_position
         self.state = "Idle"
         if self._report_pending:                    # mc_homing_cycle's realtime check
             self._report_pending = False
@@ -726,35 +765,13 @@ class GrblEmulator:
         self._send("ok")
 
     # -- motion ----------------------------------------------------------------------------
-    def _start(self, move: _Move) -> None:
-        here = self._mpos()
-        delta = [t - h for t, h in zip(move.target, here, strict=True)]
-        length = math.sqrt(sum(d * d for d in delta))
-        self._current = move
-        if length < 1e-9:
-            return
-        unit = [d / length for d in delta]
-        rates = [self._axis(ax) for ax in self.fw.axes]
-        rapid = min(r[0] / abs(u) for r, u in zip(rates, unit, strict=True) if u)
-        accel = min(r[1] / abs(u) for r, u in zip(rates, unit, strict=True) if u)
-        speed = rapid if move.rapid else min(rapid, move.feed / 60.0)
-        move.accel, move.unit = accel, unit
-        target, v, a = {}, {}, {}
-        for i, ax in enumerate(self.fw.axes):
-            if unit[i]:
-                target[ax] = self._world(ax, move.target[i])
-                v[ax] = speed * abs(unit[i]) / SCALE[ax]
-                a[ax] = accel * abs(unit[i]) / SCALE[ax]
-        self.world.gantry.move_axes(target, v, a)
-
     def _motion(self, now: float) -> None:
-        g = self.world.gantry
-        if self._hold == "decel" and not g.moving:
+        p = self.planner
+        if self._hold == "decel" and p.speed == 0.0:
             if self._jog_cancel:
                 self._jog_cancel = False
                 self._hold = ""
-                self._queue.clear()
-                self._current = None
+                p.clear(self._mpos())
                 self._parser_pos = self._mpos()
                 self.state = "Idle"
             elif self._soft_alarm:
@@ -762,21 +779,12 @@ class GrblEmulator:
                 self._alarm(2, critical=True)
             else:
                 self._hold = "done"
-        if self.state in ("Run", "Jog") and not self._hold and not g.moving:
-            self._current = None
-            if self._queue:
-                self._start(self._queue.popleft())
-            if self._current is None:
-                self.state = "Idle"
+        if self.state in ("Run", "Jog") and not self._hold and not p.blocks:
+            self.state = "Idle"
 
     def _feed_hold(self) -> None:
-        g = self.world.gantry
         if self.state in ("Run", "Jog") and not self._hold:
-            move = self._current
-            unit = move.unit if move is not None and move.unit else [1.0] * self.fw.n_axes
-            acc = move.accel if move is not None and move.accel else 1.0
-            g.decelerate({ax: max(1e-9, acc * abs(unit[i]) / SCALE[ax])
-                          for i, ax in enumerate(self.fw.axes)})
+            self.planner.hold()
             self._hold = "decel"
             if self.state == "Jog":
                 self._jog_cancel = True
@@ -788,11 +796,11 @@ class GrblEmulator:
     def _cycle_start(self) -> None:
         if self.state == "Hold" and self._hold == "done":
             self._hold = ""
-            if self._current is not None:
-                self._queue.appendleft(self._current)
-                self._current = None
-            self.state = "Run" if self._queue else "Idle"
-        elif self.state == "Idle" and self._queue:
+            self.planner.resume()
+            if self.planner.blocks:
+                self.world.gantry.command_plan(_PlannerRun(self))
+            self.state = "Run" if self.planner.blocks else "Idle"
+        elif self.state == "Idle" and self.planner.blocks:
             self.state = "Run"
 
     # -- status report ---------------------------------------------------------------------
@@ -811,7 +819,7 @@ class GrblEmulator:
             pos, kind = [m - w for m, w in zip(mpos, wco, strict=True)], "WPos"
         fields = [self._state_text(), f"{kind}:" + ",".join(f"{v:.3f}" for v in pos)]
         if mask & REPORT_BUFFER:
-            used = len(self._queue) + (self._current is not None)
+            used = len(self.planner.blocks)
             fields.append(f"Bf:{self.fw.planner_blocks - used},"
                           f"{self.fw.rx_buffer - len(self._ring)}")
         vel = self.world.gantry.velocity()

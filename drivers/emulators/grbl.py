@@ -79,7 +79,8 @@ For the stop-contract tests every received line is kept in ``received``
 G0/G1/G2/G3, ``$H``, ``$J=``) and every real-time byte in ``realtime``
 (time, byte); ``rx_high`` is the RX ring's high-water mark (bytes) and
 ``planner.junctions`` the path speed at every block end run. Faults for
-tests: ``silent``, ``garbage()``, ``truncate_next_status``, ``alarm(code)``.
+tests: ``silent``, ``garbage()``, ``truncate_next_status``, ``alarm(code)``,
+``corrupt_line`` (line noise: the first byte of that line arrives as ``#``).
 """
 
 from __future__ import annotations
@@ -211,6 +212,8 @@ class GrblEmulator:
         """Board resets (power-up and DTR)."""
         self.silent = False
         self.truncate_next_status = False
+        self.corrupt_line: int | None = None
+        """Index in ``received`` of a line whose first byte arrives as ``#`` (noise)."""
         self.state = "Alarm"
         self._mutex = threading.RLock()
         self._stop = threading.Event()
@@ -369,6 +372,9 @@ class GrblEmulator:
         if len(self._ring) >= self.fw.rx_buffer:
             self.rx_dropped += 1
             return
+        if not self._rx_acc and b not in (0x0A, 0x0D) and \
+                self.corrupt_line == len(self.received):
+            self.corrupt_line, b = None, 0x23
         self._ring.append(b)
         self.rx_high = max(self.rx_high, len(self._ring))
         if b in (0x0A, 0x0D):

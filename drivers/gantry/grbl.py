@@ -3,7 +3,9 @@
 Transport: ``serial.serial_for_url(port)`` (a device path or ``socket://host:port``)
 read by one reader thread that hands complete lines to the event loop.
 Flow control: send-response (interface.md "Simple Send-Response"), one line in
-flight. Wire units mm, mm/min, A in degrees; here m, rad.
+flight; a queued path (``queue``) is streamed with character counting
+(interface.md "Streaming Protocol: Character-Counting"): see ``_queue``.
+Wire units mm, mm/min, A in degrees; here m, rad.
 
 Coordinates: every move is sent as ``G53 G1`` (machine coordinates), after a
 check against the controller's own machine space ``[-$13x, 0]`` (read with
@@ -43,7 +45,8 @@ import serial
 
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
-from drivers.gantry.base import Gantry, MotionLimits, Pose, Travel
+from drivers.gantry import grbl_plan
+from drivers.gantry.base import Gantry, Motion, MotionLimits, Pose, Travel
 from drivers.gantry.grbl_wire import (
     ALARMS,
     CRITICAL,
@@ -52,6 +55,7 @@ from drivers.gantry.grbl_wire import (
     REFUSALS,
     Status,
     axes_of,
+    parse_options,
     parse_settings,
     parse_status,
 )
@@ -68,6 +72,26 @@ ORIGIN = {"x": 1.7, "y": 1.5, "z": 0.8, "yaw": math.pi}
 """Default homed corner: the gantry coordinates of machine zero (m, rad)."""
 MIN_POLL = 0.2
 STOP_POLL = 0.05
+SYNC = "G4P0.01"
+"""A dwell: its ok comes once the planner is empty (interface.md "Synchronization")."""
+
+
+class _Stream:
+    """A path's lines in flight (character counting): replies are FIFO per line."""
+
+    def __init__(self, lines: list[tuple[str, int | None]]) -> None:
+        self.lines = lines                 # (text, waypoint index or None for a dwell)
+        self.sent = 0
+        self.in_flight: list[int] = []     # bytes of each line not yet answered
+        self.replies = 0
+        self.error: tuple[int, int] | None = None     # (line index, error code)
+
+    def reply(self, code: int | None) -> None:
+        if self.in_flight:
+            self.in_flight.pop(0)
+        if code is not None and self.error is None:
+            self.error = (self.replies, code)
+        self.replies += 1
 
 
 class GrblGantry(Gantry):
@@ -113,6 +137,13 @@ class GrblGantry(Gantry):
         """The controller's ``$$`` settings, read at connect."""
         self.machine_space: dict[str, tuple[float, float]] = {}
         """Per axis (min, max) machine position, wire units (mm, deg)."""
+        self.rx_buffer = 128
+        """The controller's serial RX buffer (bytes; ``[OPT:]`` of ``$I``, else 1.1h's)."""
+        self.planner_blocks = 15
+        """Usable planner blocks (``[OPT:]``, else 1.1h's)."""
+        self.rx_high = 0
+        """The most bytes a streamed path ever had unanswered."""
+        self._stream: _Stream | None = None
         self._ser: serial.SerialBase | None = None
         self._reader: threading.Thread | None = None
         self._reading = threading.Event()
@@ -210,6 +241,9 @@ class GrblGantry(Gantry):
     def _on_line(self, line: str) -> None:
         if line.startswith("<"):
             self._on_status(line)
+        elif self._stream is not None and (line == "ok" or (
+                line.startswith("error:") and line[6:].isdigit())):
+            self._stream.reply(None if line == "ok" else int(line[6:]))
         elif line == "ok":
             if self._reply is not None and not self._reply.done():
                 self._reply.set_result(None)
@@ -403,10 +437,12 @@ class GrblGantry(Gantry):
             out.append(m)
         return tuple(out)
 
-    def _feed(self, target: tuple[float, ...], speed: float) -> float:
-        """Path feed (mm/min) for a straight line to ``target``: ``speed`` x the
-        fastest rate no axis exceeds (our limits and the controller's $11x)."""
-        here = self._machine_now() or target
+    def _feed(self, target: tuple[float, ...], speed: float,
+              here: tuple[float, ...] | None = None) -> float:
+        """Path feed (mm/min) for a straight line to ``target`` (from ``here``,
+        default where the machine is): ``speed`` x the fastest rate no axis
+        exceeds (our limits and the controller's $11x)."""
+        here = here or self._machine_now() or target
         delta = [t - h for t, h in zip(target, here, strict=False)]
         length = math.sqrt(sum(d * d for d in delta))
         vmax = [min(self.limits.axis(ax)[0] * SCALE[ax] * 60.0, self.settings[110 + i])
@@ -495,6 +531,14 @@ class GrblGantry(Gantry):
         info = await self._lines("$I")
         self.settings = parse_settings(await self._lines("$$"))
         self._check_controller(info, len(st.pos))
+        self.planner_blocks, self.rx_buffer = parse_options(info) or (15, 128)
+        dev = self.settings.get(11)
+        if dev is not None and dev <= 0.0:
+            log.warning("gantry: $11=%s: junction deviation 0, every corner of a queued "
+                        "path is an exact stop", dev)
+        else:
+            log.info("gantry: junction deviation $11=%s mm (blends a queued path's corners)",
+                     dev)
         if st.state == "Alarm":
             if self._homed and self._alarm not in LOST_POSITION:
                 await self._command("$X")     # ALARM:2 keeps the position (interface.md)
@@ -632,6 +676,129 @@ class GrblGantry(Gantry):
                 from None
         self._reached = (target, time.monotonic())
         return self._pose_of(target)
+
+    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+        """Stream the path with character counting: one ``G53 G1`` per waypoint at
+        the scaled feed, a waypoint with ``blend`` 0 followed by a ``G4`` dwell (an
+        exact stop: the controller empties its planner there), a final dwell
+        whose ok says the path is done. GRBL has no zone: its look-ahead passes
+        every other junction on the exact line through the waypoint at the speed
+        the controller's junction deviation ``$11`` allows (a machine setting;
+        0 stops at every corner), so a blended waypoint is passed, not rounded.
+        At most ``rx_buffer`` - 1 bytes are unanswered (interface.md's stream.py);
+        each ok/error frees its line. ``arrivals``: ``grbl_plan.predict`` (a model
+        of the look-ahead over the whole path, from rest). A waypoint counts as
+        reached when a status report puts the machine on it or on a later line
+        and off its own (``grbl_plan.passed``), a stopped one when its dwell is
+        answered, the last when the final dwell is. Each waypoint not reached
+        ``timeout`` s after its predicted arrival halts the path
+        (DeviceTimeout); an error:N on a streamed line halts it (DeviceFault
+        naming the line and the code); ``stop()``/``halt()`` (feed hold, then a
+        soft reset that flushes planner and RX buffer) end it with DeviceError."""
+        self._ready()
+        stops = self.stop_count
+        here = self._machine_now()
+        if here is None:
+            raise DeviceLost(self.name, "no status report yet")
+        targets = [self._machine_of(w.pose) for w in waypoints]
+        lines: list[tuple[str, int | None]] = []
+        feeds, at = [], here
+        for i, (w, target) in enumerate(zip(waypoints, targets, strict=True)):
+            feed = max(1.0, self._feed(target, speed, at))
+            feeds.append(feed)
+            words = "".join(f"{LETTER[ax]}{m:.3f}"
+                            for ax, m in zip(self.axes, target, strict=True))
+            lines.append((f"G53G1{words}F{feed:.0f}", i))
+            if w.blend <= 0.0 and i < len(waypoints) - 1:
+                lines.append((SYNC, i))
+            at = target
+        lines.append((SYNC, len(waypoints) - 1))
+        n = len(self.axes)
+        stops_at = [w.blend <= 0.0 for w in waypoints]
+        arrivals = grbl_plan.predict(
+            here, targets, feeds, stops_at, [self.settings[110 + i] for i in range(n)],
+            [self.settings[120 + i] for i in range(n)], float(self.settings.get(11, 0.0)),
+            dwell=0.01)
+        motion = Motion(tuple(w.pose for w in waypoints), tuple(arrivals))
+        tol = [(self.yaw_tolerance if ax == "yaw" else self.tolerance) * SCALE[ax]
+               for ax in self.axes]
+        return motion.start(self._stream_path(motion, lines, here, targets, tol, timeout,
+                                              stops))
+
+    async def _stream_path(self, motion: Motion, lines: list[tuple[str, int | None]],
+                           here: tuple[float, ...], targets: list[tuple[float, ...]],
+                           tol: list[float], timeout: float, stops: int) -> None:
+        async with self._cmd_lock:
+            self._check()
+            if stops != self.stop_count:
+                raise DeviceError(self.name, f"path not sent: stopped ({self.latch.reason})")
+            st = _Stream(lines)
+            window = self.rx_buffer - 1
+            self._reached = None
+            self._stream = st
+            t0 = time.monotonic()
+            cursor = 0
+            reports = self.reports
+            try:
+                while True:
+                    self._check()
+                    if stops != self.stop_count:
+                        raise DeviceError(self.name, f"path stopped ({self.latch.reason})")
+                    while st.sent < len(lines):          # character counting
+                        data = lines[st.sent][0].encode("ascii") + b"\n"
+                        if sum(st.in_flight) + len(data) > window:
+                            break
+                        self._write(data)
+                        st.in_flight.append(len(data))
+                        st.sent += 1
+                        self.rx_high = max(self.rx_high, sum(st.in_flight))
+                    if st.error is not None:
+                        k, code = st.error
+                        text, wp = lines[k]
+                        await self._halt()
+                        raise DeviceFault(self.name, f"streamed line {k + 1} {text!r} "
+                                                     f"(waypoint {wp}): error:{code} "
+                                                     f"{ERRORS.get(code, 'unknown error')}")
+                    done = st.replies == len(lines)
+                    # a dwell answered: its waypoint and all before it are reached
+                    for k in range(st.replies):
+                        text, wp = lines[k]
+                        if text == SYNC and wp is not None:
+                            cursor = max(cursor, wp + 1)
+                    if self.reports != reports and self._machine is not None and \
+                            self._status_at > t0:
+                        reports = self.reports
+                        if self._status is not None and self._status.state == "Hold":
+                            self._set_fault(DeviceFault(
+                                self.name, "feed hold nobody here asked for (hold button or "
+                                           "controller watchdog) during a path"))
+                            continue
+                        cursor = max(cursor, grbl_plan.passed(self._machine, here, targets,
+                                                              cursor, tol))
+                    while len(motion.reached) < min(cursor, len(targets)):
+                        motion.arrived(self._pose_of(targets[len(motion.reached)]))
+                    if done:
+                        self._reached = (targets[-1], time.monotonic())
+                        return
+                    i = len(motion.reached)
+                    deadline = t0 + motion.arrivals[i] + timeout
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        await self._halt()
+                        raise DeviceTimeout(
+                            self.name, f"path waypoint {i} {motion.targets[i]}: not reached "
+                                       f"within {motion.arrivals[i]:.2f} s + {timeout} s")
+                    replies, reps = st.replies, self.reports
+                    with contextlib.suppress(DeviceTimeout):
+                        await self._wait(lambda n=replies, r=reps: st.replies != n
+                                         or self.reports != r or stops != self.stop_count,
+                                         left, "path")
+            except asyncio.CancelledError:
+                if stops == self.stop_count and st.replies < len(lines):
+                    await self._halt()         # nothing runs on unwatched
+                raise
+            finally:
+                self._stream = None
 
     async def _halt(self) -> None:
         """Feed hold; once ``Hold:0`` (or after the deceleration bound; twice

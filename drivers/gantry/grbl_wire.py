@@ -106,6 +106,15 @@ def parse_settings(lines: list[str]) -> dict[int, float]:
     return out
 
 
+def parse_options(info: list[str]) -> tuple[int, int] | None:
+    """(planner blocks, RX buffer bytes) from ``[OPT:VL,15,128]`` in ``$I`` (IM "$I")."""
+    for line in info:
+        m = re.fullmatch(r"\[OPT:[^,\]]*,(\d+),(\d+)(?:,[^\]]*)?\]", line.strip())
+        if m:
+            return int(m.group(1)), int(m.group(2))
+    return None
+
+
 def axes_of(info: list[str]) -> str | None:
     """The axis letters from a grblHAL ``[AXS:4:XYZA]`` line, None if absent (1.1h)."""
     for line in info:

@@ -14,6 +14,7 @@ from realtime import aio, running
 from drivers.emulators.grbl import GrblEmulator
 from drivers.emulators.standin import KinematicCell
 from drivers.errors import DeviceError, DeviceFault, DeviceLatched, DeviceTimeout
+from drivers.gantry import grbl_plan
 from drivers.gantry.base import Pose
 from drivers.gantry.grbl import GrblGantry
 from drivers.gantry.path import Waypoint
@@ -131,9 +132,11 @@ async def test_the_stream_keeps_the_rx_buffer_and_loses_no_byte(cell):
     try:
         wps = [Waypoint(Pose(0.3 + 0.03 * k, 0.3 + 0.02 * (k % 2), 0.2), 0.01)
                for k in range(1, 31)]
-        n0 = len(emu.received)
+        n0, q0, t0 = len(emu.received), len(emu.realtime), time.monotonic()
         m = await g.queue(wps, timeout=5)
         end = await m.wait()
+        polls = sum(1 for _, b in emu.realtime[q0:] if b == 0x3F)
+        assert polls <= 5.0 * (time.monotonic() - t0) + 1      # no more than the 5 Hz poll
         assert end.as_tuple() == pytest.approx(wps[-1].pose.as_tuple(), abs=2e-5)
         assert len(m.reached) == 30
         assert emu.rx_dropped == 0 and emu.rx_high <= 128
@@ -151,6 +154,7 @@ async def test_a_stop_in_a_path_empties_the_planner_and_nothing_moves(cell, how)
     try:
         wps = [Waypoint(Pose(1.3, 0.3, 0.2), 0.05), Waypoint(Pose(1.3, 1.2, 0.2), 0.05),
                Waypoint(Pose(0.3, 1.2, 0.2), 0.05), Pose(0.3, 0.3, 0.2)]
+        bad = g.bad_lines
         m = await g.queue(wps, speed=0.1, timeout=30)
         t_end = time.monotonic() + 5
         while world_xyz(cell)[0] < 0.5 and time.monotonic() < t_end:
@@ -165,6 +169,7 @@ async def test_a_stop_in_a_path_empties_the_planner_and_nothing_moves(cell, how)
         await asyncio.sleep(0.6)
         assert world_xyz(cell) == pytest.approx(here, abs=1e-9)
         assert [r for r in emu.motion_lines if r.t > t_stop] == []
+        assert g.bad_lines == bad            # replies of flushed lines: none stray
         if how == "stop":
             with pytest.raises(DeviceLatched):
                 await g.queue(wps)
@@ -248,3 +253,35 @@ async def test_queued_is_not_slower_than_sequential_moves(cell, deviation):
         assert queued < sequential + 0.1
     finally:
         await finish(emu, g)
+
+
+def test_passing_is_decided_from_the_line_the_machine_is_on():
+    tol = [0.02, 0.02, 0.02]
+    start, pts = (0.0, 0.0, 0.0), [(100.0, 0.0, 0.0), (100.0, 50.0, 0.0), (0.0, 50.0, 0.0)]
+    assert grbl_plan.passed((60.0, 0.0, 0.0), start, pts, 0, tol) == 0
+    assert grbl_plan.passed((100.0, 0.01, 0.0), start, pts, 0, tol) == 1     # at the corner
+    assert grbl_plan.passed((100.0, 20.0, 0.0), start, pts, 0, tol) == 1
+    assert grbl_plan.passed((40.0, 50.0, 0.0), start, pts, 0, tol) == 2      # never the last
+    # a reversal: on the way back the machine is on both lines: late, never early
+    back = [(100.0, 0.0, 0.0), (20.0, 0.0, 0.0), (20.0, 30.0, 0.0)]
+    assert grbl_plan.passed((50.0, 0.0, 0.0), start, back, 0, tol) == 0
+    assert grbl_plan.passed((20.0, 10.0, 0.0), start, back, 0, tol) == 2
+
+
+def test_the_prediction_follows_the_junction_deviation():
+    rates, accels = [120000.0] * 3, [10000.0] * 3
+    corner = [(500.0, 0.0, 0.0), (500.0, 500.0, 0.0)]
+    feeds = [120000.0, 120000.0]
+    t = {dev: grbl_plan.predict((0.0, 0.0, 0.0), corner, feeds, [False, False], rates,
+                                accels, dev)
+         for dev in (0.0, 0.01, 1.0, 100.0)}
+    # rest to rest: 500 mm at 2000 mm/s, 10 m/s^2 -> 0.25 + 0.2 s per leg
+    assert t[0.0] == pytest.approx([0.45, 0.9], abs=1e-9)
+    assert t[0.0][1] > t[0.01][1] > t[1.0][1] > t[100.0][1]
+    # a straight continuation runs through at the feed: 1000 mm in 0.5 + 0.2 s
+    line = [(500.0, 0.0, 0.0), (1000.0, 0.0, 0.0)]
+    assert grbl_plan.predict((0.0, 0.0, 0.0), line, feeds, [False, False], rates, accels,
+                             0.0)[1] == pytest.approx(0.7, abs=1e-9)
+    # stopped at the first (a dwell there): rest to rest again, plus the dwell
+    assert grbl_plan.predict((0.0, 0.0, 0.0), line, feeds, [True, False], rates, accels,
+                             1.0, dwell=0.01)[1] == pytest.approx(0.91, abs=1e-9)

@@ -144,6 +144,7 @@ class GrblGantry(Gantry):
         self.rx_high = 0
         """The most bytes a streamed path ever had unanswered."""
         self._stream: _Stream | None = None
+        self._stale = 0       # replies still due to an ended path's lines (until a reset)
         self._ser: serial.SerialBase | None = None
         self._reader: threading.Thread | None = None
         self._reading = threading.Event()
@@ -244,6 +245,8 @@ class GrblGantry(Gantry):
         elif self._stream is not None and (line == "ok" or (
                 line.startswith("error:") and line[6:].isdigit())):
             self._stream.reply(None if line == "ok" else int(line[6:]))
+        elif self._stale and (line == "ok" or line.startswith("error:")):
+            self._stale -= 1          # an ended path's line, answered before the reset
         elif line == "ok":
             if self._reply is not None and not self._reply.done():
                 self._reply.set_result(None)
@@ -304,6 +307,7 @@ class GrblGantry(Gantry):
 
     def _on_banner(self, line: str) -> None:
         self._banner_at = time.monotonic()
+        self._stale = 0               # the reset flushed the RX buffer
         self.firmware = line
         self._fail_reply(DeviceError(self.name, "line flushed by a controller reset"))
         if self._expect_banner > 0:
@@ -799,6 +803,7 @@ class GrblGantry(Gantry):
                 raise
             finally:
                 self._stream = None
+                self._stale = len(st.in_flight) if self._banner_at <= t0 else 0
 
     async def _halt(self) -> None:
         """Feed hold; once ``Hold:0`` (or after the deceleration bound; twice

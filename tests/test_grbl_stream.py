@@ -44,7 +44,8 @@ async def started(cell, deviation: float, firmware: str = "grbl"
     emu = GrblEmulator(cell, firmware=firmware, settings=base | {11: deviation},
                        boot_delay=0.3)
     emu.start()
-    g = GrblGantry(emu.port, axes="xyz" if firmware == "grbl" else "xyza")
+    # a looser silence limit for a loaded box: detection is measured in test_drv_grbl
+    g = GrblGantry(emu.port, axes="xyz" if firmware == "grbl" else "xyza", lost_after=2.0)
     await g.connect()
     await g.home(timeout=30)
     await g.move_to(START, timeout=10)

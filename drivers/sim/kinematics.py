@@ -109,12 +109,21 @@ class Segment:
         return self.p + self.v * t + 0.5 * self.a * t * t, self.v + self.a * t
 
 
-def plan_axis(p0: float, v0: float, end: float, v: float, a: float, d: float) -> list[Segment]:
+def plan_axis(p0: float, v0: float, end: float, v: float, a: float, d: float,
+              v_end: float = 0.0) -> list[Segment]:
     """Segments from (``p0``, ``v0``) to rest at ``end`` with speed limit ``v``,
     acceleration ``a`` and deceleration ``d`` (all > 0): decelerate first if
-    moving away, too fast, or unable to stop in time (then come back)."""
+    moving away, too fast, or unable to stop in time (then come back).
+    ``v_end`` > 0: pass ``end`` at that speed (toward it, at most ``v``; less
+    if it cannot be reached over the distance, more if the axis cannot slow
+    down to it in time) instead of stopping there; the last segment is then
+    a zero-length one at ``end`` with the passing velocity."""
     if not (v > 0 and a > 0 and d > 0):
         raise ValueError(f"axis limits must be > 0, got v={v}, a={a}, d={d}")
+    if v_end > 0.0 and end != p0:
+        through = _plan_through(p0, v0, end, v, a, d, min(v_end, v))
+        if through is not None:
+            return through
     segs: list[Segment] = []
     p, u = p0, v0
     for _ in range(4):
@@ -146,6 +155,44 @@ def plan_axis(p0: float, v0: float, end: float, v: float, a: float, d: float) ->
     raise RuntimeError(f"plan_axis did not converge from {p0}, {v0} to {end}")
 
 
+def _plan_through(p0: float, v0: float, end: float, v: float, a: float, d: float,
+                  ve: float) -> list[Segment] | None:
+    """``plan_axis`` with a passing speed ``ve`` > 0 at ``end``; None when the axis
+    moves away from ``end`` (then it must turn first: a rest-to-rest plan)."""
+    D = abs(end - p0)
+    s = 1.0 if end > p0 else -1.0
+    u = v0 * s                                   # speed toward the target
+    if u < 0.0:
+        return None
+    segs: list[Segment] = []
+    p = p0
+    if u > v * (1 + 1e-9):                       # slower profile: slow down first
+        t = (u - v) / d
+        if u * t - 0.5 * d * t * t >= D:
+            t = (u - math.sqrt(max(0.0, u * u - 2 * d * D))) / d
+            segs.append(Segment(t, p, s * u, -s * d))
+            return segs + [Segment(0.0, end, s * (u - d * t), 0.0)]
+        segs.append(Segment(t, p, s * u, -s * d))
+        p, u = p + s * (u * t - 0.5 * d * t * t), v
+        D = abs(end - p)
+    if (u * u - ve * ve) / (2 * d) >= D:         # cannot slow to ve: pass faster
+        t = (u - math.sqrt(max(0.0, u * u - 2 * d * D))) / d
+        segs.append(Segment(t, p, s * u, -s * d))
+        return segs + [Segment(0.0, end, s * (u - d * t), 0.0)]
+    ve = min(ve, math.sqrt(u * u + 2 * a * D))   # as fast as the distance allows
+    vp = math.sqrt((D + u * u / (2 * a) + ve * ve / (2 * d)) / (0.5 / a + 0.5 / d))
+    vp = max(min(v, vp), u, ve)
+    t1, d1 = (vp - u) / a, (vp * vp - u * u) / (2 * a)
+    t3, d3 = (vp - ve) / d, (vp * vp - ve * ve) / (2 * d)
+    t2 = max(0.0, D - d1 - d3) / vp
+    for dur, acc in ((t1, s * a), (t2, 0.0), (t3, -s * d)):
+        if dur > 0:
+            segs.append(Segment(dur, p, s * u, acc))
+            p, w = segs[-1].at(dur)
+            u = w * s
+    return segs + [Segment(0.0, end, s * ve, 0.0)]
+
+
 @dataclass
 class AxisMove:
     """One axis on its own segments; ``t`` s since the start."""
@@ -164,6 +211,22 @@ class AxisMove:
             t -= s.dur
         last = self.segments[-1]
         return last.at(last.dur)[0], 0.0
+
+    @classmethod
+    def legs(cls, p0: float, v0: float, legs) -> tuple[AxisMove, list[float]]:
+        """One move through several legs ``(end, v, a, d, v_end)``, each planned
+        from where and how fast the one before ends (``plan_axis``); returns the
+        move and the time (s from its start) each leg ends."""
+        segs: list[Segment] = []
+        ends: list[float] = []
+        p, u, t = p0, v0, 0.0
+        for end, v, a, d, v_end in legs:
+            leg = plan_axis(p, u, float(end), v, a, d, v_end)
+            segs.extend(leg)
+            t += sum(sg.dur for sg in leg)
+            ends.append(t)
+            p, u = leg[-1].at(leg[-1].dur)
+        return cls(segs), ends
 
 
 @dataclass
@@ -271,6 +334,20 @@ class GantryModel:
         self._profiles.pop(ax, None)
         self._axis_moves[ax] = m
         return m.duration
+
+    def command_axis_legs(self, ax: str, legs) -> list[float]:
+        """Move axis ``ax`` alone through ``legs`` = [(end, v, a, d, v_end), ...]
+        (``AxisMove.legs``) from where and how fast it moves now; returns the time
+        from now (s) at which each leg ends."""
+        m, ends = AxisMove.legs(self.position[ax], self.axis_velocity(ax), legs)
+        self._profiles.pop(ax, None)
+        self._axis_moves[ax] = m
+        return ends
+
+    def axis_elapsed(self, ax: str) -> float | None:
+        """Seconds since the axis's own move (``command_axis*``) began; None if none."""
+        m = self._axis_moves.get(ax)
+        return None if m is None else m.t
 
     def stop_axis(self, ax: str, d: float) -> float:
         """Decelerate axis ``ax`` at ``d`` to rest; returns the time to stand still."""

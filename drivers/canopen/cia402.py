@@ -38,6 +38,7 @@ CW_CHANGE_IMMEDIATELY = 1 << 5
 CW_RELATIVE = 1 << 6
 CW_FAULT_RESET = 1 << 7
 CW_HALT = 1 << 8
+CW_CHANGE_ON_SET_POINT = 1 << 9  # pp, with bit 5 = 0: pass the target, go on to the next
 
 SHUTDOWN = 0x0006
 SWITCH_ON = 0x0007

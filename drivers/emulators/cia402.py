@@ -22,16 +22,36 @@ Written from the specifications, not from our driver:
     modes" 0x6502 (bit 0 profile position, bit 5 homing): a mode the drive
     does not support is refused with SDO abort 0x06090030.
   * "Profile position mode": a rising "new set-point" (bit 4) takes the
-    target 0x607A; bit 6 = relative (to the last target, the positioning
-    option default); bit 5 = change set immediately (the new target
-    replaces the move in progress from the current position and velocity)
-    or, bit 5 = 0, buffered (the drive finishes the move in progress, then
-    starts the next; one set-point is buffered and "set-point
-    acknowledge", bit 12, stays 1 while the buffer is full). Each axis moves
-    on its own trapezoid with its own profile velocity 0x6081,
-    acceleration 0x6083 and deceleration 0x6084 (``GantryModel.
-    command_axis``). Target reached (bit 10) = standing within the
-    position window 0x6067 of the target.
+    target 0x607A with the profile velocity 0x6081, acceleration 0x6083,
+    deceleration 0x6084 and end velocity 0x6082 as they are then (a
+    set-point is its target and its profile: objects written later change
+    the next set-point, not this one); bit 6 = relative (to the last
+    target, the positioning option default); bit 5 = change set
+    immediately (the new target replaces the move in progress, and the
+    buffered one, from the current position and velocity) or, bit 5 = 0,
+    buffered ("set of set-points": one set-point is buffered behind the
+    move in progress and "set-point acknowledge", bit 12, stays 1 while
+    the buffer is full: 0 = "previous set-point already processed, waiting
+    for new set-point", 1 = "previous set-point still in process"). Bit 9
+    "change on set-point", taken with a buffered set-point (only with bit
+    5 = 0): 0 = the move in progress ends at rest in the position window
+    0x6067 before the buffered one starts; 1 = the axis does not stop at
+    the first target: it goes on at the first set-point's profile velocity
+    until it has reached that target, then changes over to the new set-
+    point's profile (as the standard's bit table and drive manuals state
+    it, e.g. Applied Motion's CANopen manual, appendix K, and Bonfiglioli
+    Active Cube CM-PROFINET, profile position bits). Drive-configurable
+    (``DriveSettings``): ``change_on_set_point`` (False: a drive that
+    ignores bit 9, as drives that offer only single set-points or finish
+    each positioning at rest) and ``end_velocity`` (True: the target is
+    passed at the end velocity 0x6082 of its set-point, at most its
+    profile velocity, as drives that use the end velocity object for
+    this; 0x6082 = 0 is then a stop). Halt (bit 8) keeps both set-points:
+    "0 = positioning shall be executed or continued"; a new set-point with
+    bit 5 = 1 replaces them. Each axis moves on its own trapezoid
+    (``GantryModel.command_axis_legs``). Target reached (bit 10) =
+    standing within the position window 0x6067 of the target with no
+    set-point buffered.
   * "Homing mode": method 0x6098 started by a rising bit 4; 35 (the old
     number) and 37 "homing on the current position": no motion, position
     actual 0x6064 := home offset 0x607C. Methods 19 and 20 (home switch on
@@ -80,6 +100,7 @@ from canopen.sdo import SdoAbortedError
 from drivers.canopen import AXIS_EDS, TPDO1, cia402, connect_network
 from drivers.canopen.cia402 import (
     CW_CHANGE_IMMEDIATELY,
+    CW_CHANGE_ON_SET_POINT,
     CW_HALT,
     CW_NEW_SET_POINT,
     CW_RELATIVE,
@@ -111,7 +132,11 @@ class DriveSettings:
     (0x6098), ``home_offset`` increments (0x607C), ``quick_stop_option``
     (0x605A), ``halt_option`` (0x605D); ``home_switch`` world m of the home
     switch edge (methods 19/20), ``home_search`` m searched before a homing
-    error; ``serial`` (0x1018:4); ``supported_modes`` (0x6502 bits).
+    error; ``serial`` (0x1018:4); ``supported_modes`` (0x6502 bits);
+    ``change_on_set_point``: controlword bit 9 honoured (False: ignored, every
+    buffered set-point starts from rest); ``end_velocity``: a target passed
+    with bit 9 is passed at its set-point's 0x6082 (True) or its profile
+    velocity 0x6081 (False).
     """
 
     event_timer: int = 10
@@ -126,6 +151,8 @@ class DriveSettings:
     home_search: float = 3.0
     serial: int = 1
     supported_modes: int = 0x21
+    change_on_set_point: bool = True
+    end_velocity: bool = False
 
     def with_(self, **kw) -> DriveSettings:
         return dataclasses.replace(self, **kw)
@@ -149,6 +176,20 @@ def settings_for(nodes: dict[str, int], scales: dict[str, float],
                         home_offset=round(pos / scales[ax]))
         out[ax] = s
     return out
+
+
+@dataclass(frozen=True)
+class SetPoint:
+    """A set-point as the drive took it: target (increments) and its profile
+    (velocity, acceleration, deceleration, end velocity in world units per s,
+    s^2); ``through``: bit 9 was 1 when it was buffered (pass the one before)."""
+
+    target: int
+    v: float
+    a: float
+    d: float
+    ve: float
+    through: bool = False
 
 
 class Cia402Drive(Node301):
@@ -182,7 +223,9 @@ class Cia402Drive(Node301):
         self.homing_error = False
         self.homing: list[tuple[int, int, bool]] | None = None   # legs (dir, speed, until)
         self.target: int | None = None
-        self.pending: int | None = None
+        self.sp: SetPoint | None = None          # the set-point in progress
+        self.pending: SetPoint | None = None     # the buffered one
+        self.leg_end: float | None = None        # when the axis passes self.target
         self.in_move = False
         self.ack = False
         self.halted = False
@@ -209,11 +252,27 @@ class Cia402Drive(Node301):
     def _standstill(self) -> bool:
         return not self.world.gantry.axis_moving(self.axis)
 
-    def _go(self, target: int) -> None:
-        g = self.world.gantry
-        g.command_axis(self.axis, (target - self.zero) * self.scale,
-                       max(1, self.value(0x6081)) * self.scale,
-                       max(1, self.value(0x6083)) * self.scale, self._dec(0x6084))
+    def _take(self, target: int, through: bool) -> SetPoint:
+        """Latch the profile objects with a set-point (rising bit 4)."""
+        return SetPoint(target, max(1, self.value(0x6081)) * self.scale,
+                        max(1, self.value(0x6083)) * self.scale, self._dec(0x6084),
+                        self.value(0x6082) * self.scale, through)
+
+    def _passing_speed(self, sp: SetPoint) -> float:
+        return min(sp.v, sp.ve) if self.settings.end_velocity else sp.v
+
+    def _go(self) -> None:
+        """Move to the set-point in progress from the axis's present motion; with
+        a buffered set-point taken with bit 9 = 1, through its target into it."""
+        assert self.sp is not None
+        sp, nxt = self.sp, self.pending
+        world = (sp.target - self.zero) * self.scale
+        legs = [(world, sp.v, sp.a, sp.d, 0.0)]
+        if nxt is not None and nxt.through and self._passing_speed(sp) > 0.0:
+            legs = [(world, sp.v, sp.a, sp.d, self._passing_speed(sp)),
+                    ((nxt.target - self.zero) * self.scale, nxt.v, nxt.a, nxt.d, 0.0)]
+        ends = self.world.gantry.command_axis_legs(self.axis, legs)
+        self.leg_end = ends[0] if len(ends) > 1 else None
         self.in_move = True
 
     def _stop(self, index: int) -> None:
@@ -305,7 +364,7 @@ class Cia402Drive(Node301):
         elif prev & CW_HALT and not cw & CW_HALT:
             self.halted = False
             if self.mode == cia402.MODE_PROFILE_POSITION and self.in_move:
-                self._go(self.target)                    # resume the positioning
+                self._go()                               # continue the positioning
         if self.mode == cia402.MODE_PROFILE_POSITION:
             if rising:
                 self._set_point(cw)
@@ -316,20 +375,32 @@ class Cia402Drive(Node301):
 
     def _abort_motion(self) -> None:
         self.in_move, self.pending, self.homing, self.ack = False, None, None, False
+        self.leg_end = None
 
     def _set_point(self, cw: int) -> None:
         t = self.value(0x607A)
         if cw & CW_RELATIVE:
             t += self.target if self.target is not None else self.pos_inc()
+        through = bool(cw & CW_CHANGE_ON_SET_POINT) and self.settings.change_on_set_point
         if cw & CW_CHANGE_IMMEDIATELY or not self.in_move:
-            self.target, self.pending, self.ack = t, None, True
+            self.sp, self.pending, self.ack = self._take(t, False), None, True
+            self.target = t
             if self.halted:
                 self.in_move = True                      # starts when halt is released
             else:
-                self._go(t)
+                self._go()
         elif self.pending is None:
-            self.pending, self.ack = t, True             # buffered behind the move
+            self.pending, self.ack = self._take(t, through), True   # buffered
+            if through and not self.halted:
+                self._go()                               # pass the target in progress
         # else: the buffer is full; the set-point is not taken (ack stays 1)
+
+    def _next(self) -> None:
+        """The buffered set-point becomes the one in progress."""
+        self.sp, self.pending, self.leg_end = self.pending, None, None
+        assert self.sp is not None
+        self.target = self.sp.target
+        self.ack = bool(self.cw & CW_NEW_SET_POINT)
 
     def _start_homing(self) -> None:
         self.attained = self.homing_error = False
@@ -359,6 +430,7 @@ class Cia402Drive(Node301):
     def _homed(self) -> None:
         self.homing, self.homed, self.attained = None, True, True
         self.target, self.in_move, self.pending = None, False, None
+        self.sp, self.leg_end = None, None
 
     def _homing_step(self) -> None:
         assert self.homing is not None
@@ -410,14 +482,17 @@ class Cia402Drive(Node301):
                 return
             if self.homing is not None:
                 self._homing_step()
+            elif self.in_move and not self.halted and self.leg_end is not None:
+                elapsed = self.world.gantry.axis_elapsed(self.axis)
+                if elapsed is None or elapsed >= self.leg_end:
+                    self._next()                   # target passed: the axis goes on
             elif self.in_move and still and not self.halted:
                 window = self.value(0x6067)
                 if self.target is not None and abs(self.pos_inc() - self.target) <= window:
                     self.in_move = False
                     if self.pending is not None:
-                        self.target, self.pending = self.pending, None
-                        self._go(self.target)
-                        self.ack = bool(self.cw & CW_NEW_SET_POINT)
+                        self._next()
+                        self._go()
                 else:
                     self.in_move = False
 

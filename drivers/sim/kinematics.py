@@ -171,14 +171,14 @@ def _plan_through(p0: float, v0: float, end: float, v: float, a: float, d: float
         if u * t - 0.5 * d * t * t >= D:
             t = (u - math.sqrt(max(0.0, u * u - 2 * d * D))) / d
             segs.append(Segment(t, p, s * u, -s * d))
-            return segs + [Segment(0.0, end, s * (u - d * t), 0.0)]
+            return [*segs, Segment(0.0, end, s * (u - d * t), 0.0)]
         segs.append(Segment(t, p, s * u, -s * d))
         p, u = p + s * (u * t - 0.5 * d * t * t), v
         D = abs(end - p)
     if (u * u - ve * ve) / (2 * d) >= D:         # cannot slow to ve: pass faster
         t = (u - math.sqrt(max(0.0, u * u - 2 * d * D))) / d
         segs.append(Segment(t, p, s * u, -s * d))
-        return segs + [Segment(0.0, end, s * (u - d * t), 0.0)]
+        return [*segs, Segment(0.0, end, s * (u - d * t), 0.0)]
     ve = min(ve, math.sqrt(u * u + 2 * a * D))   # as fast as the distance allows
     vp = math.sqrt((D + u * u / (2 * a) + ve * ve / (2 * d)) / (0.5 / a + 0.5 / d))
     vp = max(min(v, vp), u, ve)
@@ -190,7 +190,7 @@ def _plan_through(p0: float, v0: float, end: float, v: float, a: float, d: float
             segs.append(Segment(dur, p, s * u, acc))
             p, w = segs[-1].at(dur)
             u = w * s
-    return segs + [Segment(0.0, end, s * ve, 0.0)]
+    return [*segs, Segment(0.0, end, s * ve, 0.0)]
 
 
 @dataclass

@@ -72,7 +72,7 @@ from drivers.canopen import (
 from drivers.canopen.cia402 import PDO
 from drivers.changes import Changes
 from drivers.errors import DeviceError, DeviceFault, DeviceLost, DeviceRefused, DeviceTimeout
-from drivers.gantry.base import Gantry, MotionLimits, Pose, Travel
+from drivers.gantry.base import Gantry, Motion, MotionLimits, Pose, Travel
 from drivers.health import Health, HealthState
 from drivers.link import Backoff
 
@@ -137,6 +137,7 @@ class _Axis:
         self.configured = False
         self.enabled = False
         self.profile: tuple[int, int, int] | None = None
+        self.end_velocity: int | None = None      # 0x6082 as last written
         self.identity: tuple[int, int, int] = (0, 0, 0)
 
     @property
@@ -378,7 +379,7 @@ class Canopen402Gantry(Gantry):
     def _on_bootup(self, a: _Axis) -> None:
         was = a.configured
         a.configured = a.enabled = False
-        a.profile = None
+        a.profile = a.end_velocity = None
         if was:
             self._homed = False
             self._set_fault(DeviceFault(a.device, "boot-up: the drive restarted (NMT reset or "
@@ -471,7 +472,7 @@ class Canopen402Gantry(Gantry):
         if self.halt_option is not None:
             await self._write(a, 0x605D, self.halt_option)
         await self._configure_homing(a)
-        a.profile = None
+        a.profile = a.end_velocity = None
         a.last_hb = time.monotonic()
         a.node.nmt.send_command(0x01)   # start: operational
         a.pos = await self._read(a, 0x6064)
@@ -558,10 +559,14 @@ class Canopen402Gantry(Gantry):
             if not a.enabled:            # connected while latched: enable now
                 await self._enable(a)
 
-    def _line(self, values: dict[str, float], speed: float) -> dict[str, tuple[int, int, int]]:
+    def _line(self, values: dict[str, float], speed: float, start: Pose | None = None
+              ) -> dict[str, tuple[int, int, int]]:
         """Per-axis (velocity, acceleration, deceleration) in increments so that
-        every axis's trapezoid is its distance times one shape: a straight line."""
-        dist = {ax: abs(values[ax] - a.pos * a.cfg.scale) for ax, a in self.axes.items()}
+        every axis's trapezoid is its distance times one shape: a straight line
+        from ``start`` (default: where the axes are) to ``values``."""
+        here = ({ax: a.pos * a.cfg.scale for ax, a in self.axes.items()} if start is None
+                else dict(zip(AXES, start.as_tuple(), strict=True)))
+        dist = {ax: abs(values[ax] - here[ax]) for ax in self.axes}
         lim = {ax: self.limits.axis(ax) for ax in AXES}
         moving = [ax for ax in AXES if dist[ax] > self.axes[ax].cfg.scale]
         kv = min((lim[ax][0] * speed / dist[ax] for ax in moving), default=0.0)
@@ -576,15 +581,23 @@ class Canopen402Gantry(Gantry):
             out[ax] = (vi, ai, ai)
         return out
 
-    async def _set_profiles(self, profiles: dict[str, tuple[int, int, int]], stops: int) -> None:
-        """Write the profile objects that differ from what the drive has."""
-        for ax, a in self.axes.items():
+    async def _set_profiles(self, profiles: dict[str, tuple[int, int, int]], stops: int,
+                            axes: Iterable[str] = AXES, end_velocity: bool = False) -> None:
+        """Write the profile objects that differ from what the drive has (with
+        ``end_velocity``: 0x6082 = the profile velocity too)."""
+        for ax in axes:
+            a = self.axes[ax]
             want, have = profiles[ax], a.profile
             a.profile = None                    # unknown until every write went through
             for k, index in enumerate((0x6081, 0x6083, 0x6084)):
                 if have is None or have[k] != want[k]:
                     self._guard(stops, "profile")
                     await self._write(a, index, want[k])
+            if end_velocity and a.end_velocity != want[0]:
+                a.end_velocity = None
+                self._guard(stops, "profile")
+                await self._write(a, 0x6082, want[0])
+                a.end_velocity = want[0]
             a.profile = want
 
     async def _home(self, timeout: float) -> None:
@@ -656,6 +669,17 @@ class Canopen402Gantry(Gantry):
             await self._halt()
             raise
         return self._pose()
+
+    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+        """Buffered set-points (``drivers.gantry.canopen402_path``); arrivals
+        predicted by the host planner (``plan_path``) from the last pose."""
+        from drivers.gantry.canopen402_path import run_path
+        from drivers.gantry.path import plan_path
+
+        await self._ready()
+        plan = plan_path(self._pose(), waypoints, self.limits, speed)
+        motion = Motion(tuple(w.pose for w in waypoints), plan.arrivals)
+        return motion.start(run_path(self, list(waypoints), speed, timeout, motion))
 
     async def _halt(self) -> None:
         """Halt (controlword bit 8) every axis in operation; an axis not enabled is

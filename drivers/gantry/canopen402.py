@@ -582,9 +582,10 @@ class Canopen402Gantry(Gantry):
         return out
 
     async def _set_profiles(self, profiles: dict[str, tuple[int, int, int]], stops: int,
-                            axes: Iterable[str] = AXES, end_velocity: bool = False) -> None:
-        """Write the profile objects that differ from what the drive has (with
-        ``end_velocity``: 0x6082 = the profile velocity too)."""
+                            axes: Iterable[str] = AXES,
+                            end_velocity: dict[str, int] | None = None) -> None:
+        """Write the profile objects that differ from what the drive has (and the
+        end velocity 0x6082 of the axes in ``end_velocity``)."""
         for ax in axes:
             a = self.axes[ax]
             want, have = profiles[ax], a.profile
@@ -593,11 +594,11 @@ class Canopen402Gantry(Gantry):
                 if have is None or have[k] != want[k]:
                     self._guard(stops, "profile")
                     await self._write(a, index, want[k])
-            if end_velocity and a.end_velocity != want[0]:
+            if end_velocity is not None and a.end_velocity != end_velocity[ax]:
                 a.end_velocity = None
                 self._guard(stops, "profile")
-                await self._write(a, 0x6082, want[0])
-                a.end_velocity = want[0]
+                await self._write(a, 0x6082, end_velocity[ax])
+                a.end_velocity = end_velocity[ax]
             a.profile = want
 
     async def _home(self, timeout: float) -> None:

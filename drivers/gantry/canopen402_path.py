@@ -13,8 +13,11 @@ the drive's buffer is free (set-point acknowledge, bit 12, back to 0),
 so the next one waits in the drive while the current one runs. Bit 9
 (change on set-point) = 1 when the axis goes on in the same direction
 through a waypoint with a blend zone: the drive passes that target at
-speed; otherwise 0 (it stops there: a corner where it turns back, or the
-last use of that axis).
+speed, and the next segment can stop it from that speed within its
+distance; a waypoint is passed by every axis of its segment or by none
+(one that stopped while the others passed would arrive half a ramp
+later and start the next segment out of step). Otherwise 0: the axes stop
+there together (a corner where one turns back, or stops).
 
 An axis that stands still in segment k-1 and moves in k would start at
 once from a buffered set-point (its drive has nothing in progress), so
@@ -78,10 +81,40 @@ async def run_path(g, waypoints, speed: float, timeout: float, motion: Motion) -
     t0 = loop.time()
     ack, reached = cia402.SW_SET_POINT_ACK, cia402.SW_TARGET_REACHED
 
+    # per segment: the straight line's profiles, the velocity capped at the peak
+    # the trapezoid reaches (the same motion; a target passed at it is passed at
+    # the speed the segment had there)
+    prof: list[dict[str, tuple[int, int, int]]] = []
+    for k in range(n):
+        line = g._line(dict(zip(AXES, poses[k].as_tuple(), strict=True)), speed,
+                       start=(start if k == 0 else poses[k - 1]))
+        prof.append({ax: (min(v, max(1, math.isqrt(acc * abs(dist[k][ax])))), acc, dec)
+                     for ax, (v, acc, dec) in line.items()})
+
+    def passes(ax: str, k: int) -> bool:
+        """Could axis ``ax`` pass waypoint k-1 at speed into segment k? On in the
+        same direction, and segment k stops it from that speed within its
+        distance (no overshoot)."""
+        if ax not in moving[k] or dist[k - 1][ax] * dist[k][ax] <= 0:
+            return False
+        v = prof[k - 1][ax][0]
+        return v * v / (2.0 * prof[k][ax][2]) <= abs(dist[k][ax])
+
+    # a waypoint is passed by all the axes of its segment or by none: one that
+    # stopped while the others passed would arrive half a ramp later, and the
+    # next segment would start out of step
+    blended = [k > 0 and waypoints[k - 1].blend > 0.0 and bool(moving[k - 1])
+               and all(passes(ax, k) for ax in moving[k - 1]) for k in range(n)]
+
     def through(ax: str, k: int) -> bool:
         """Bit 9 with segment k's set-point: pass waypoint k-1 at speed."""
-        return (k > 0 and waypoints[k - 1].blend > 0.0 and ax in moving[k - 1]
-                and dist[k - 1][ax] * dist[k][ax] > 0)
+        return blended[k] and ax in moving[k - 1]
+
+    def end_velocity(ax: str, k: int) -> int:
+        """0x6082 of segment k's set-point: the speed to pass its target at."""
+        if k + 1 < n and through(ax, k + 1):
+            return min(prof[k][ax][0], prof[k + 1][ax][0])
+        return prof[k][ax][0]
 
     def done_count(ax: str) -> int:
         """How many of the axis's set-points the drive has finished."""
@@ -130,10 +163,9 @@ async def run_path(g, waypoints, speed: float, timeout: float, motion: Motion) -
         axes = [g.axes[ax] for ax in moving[k]]
         if not axes:
             return
-        profiles = g._line(dict(zip(AXES, poses[k].as_tuple(), strict=True)), speed,
-                           start=(start if k == 0 else poses[k - 1]))
         g._guard(stops, f"path set-point {k}")
-        await g._set_profiles(profiles, stops, axes=moving[k], end_velocity=True)
+        await g._set_profiles(prof[k], stops, axes=moving[k],
+                              end_velocity={ax: end_velocity(ax, k) for ax in moving[k]})
         g._guard(stops, f"path set-point {k}")
         words = {}
         for a in axes:

@@ -62,7 +62,15 @@ class Recorder:
         return min(rows, key=lambda r: abs(r[1][ax] - value))
 
     def first_reach(self, ax: str, value: float, tol: float = 2e-4) -> float:
-        return next(t for t, p, _ in self.rows if abs(p[ax] - value) <= tol)
+        """When the axis first came within ``tol`` of ``value`` or crossed it
+        (interpolated between samples: a passing axis moves mm per sample)."""
+        for (t0, p0, _), (t1, p1, _) in zip(self.rows, self.rows[1:], strict=False):
+            a, b = p0[ax] - value, p1[ax] - value
+            if abs(a) <= tol:
+                return t0
+            if a * b < 0:
+                return t0 + (t1 - t0) * a / (a - b)
+        raise AssertionError(f"{ax} never reached {value}")
 
 
 @contextlib.asynccontextmanager

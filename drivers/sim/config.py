@@ -87,7 +87,11 @@ class WorldConfig:
     the working area until every object lies in it (counters then start at 0),
     for experiments that count the pile;
     freeze_distance: objects at rest this far (m) from the gripper tip are made
-    static while the belt stands (0 = off), a measured speed lever.
+    static (0 = off), a measured speed lever;
+    belt_frame: simulate in the belt's frame (objects resting on the running
+    belt stand still in pybullet, so they sleep and freeze as on a standing
+    belt); False: the belt is a heavy slab driven at the belt speed that
+    carries objects by friction (every object stays awake while it runs).
     """
 
     belt: BeltConfig = field(default_factory=BeltConfig)
@@ -102,6 +106,7 @@ class WorldConfig:
     solver_iterations: int = 10
     sleeping: bool = True
     freeze_distance: float = 0.45
+    belt_frame: bool = True
     pile_region: tuple[tuple[float, float], tuple[float, float]] = ((0.25, 1.25), (0.2, 0.8))
     settle_s: float = 1.5
     pile_on_belt: bool = False

@@ -46,6 +46,7 @@ G = 9.81
 _PARK_Z = -50.0
 _BELT_MASS = 1e5
 _PARKED = ("in_chute", "floor", "lost", "cleared")
+_END_ZONE = 0.3   # m from a belt end where bodies are kept awake in the belt frame
 
 
 @dataclass
@@ -156,6 +157,11 @@ class World:
         self._t_cmd = 0.0
         self._belt_speed = 0.0
         self._belt_pos = 0.0
+        # belt frame: pybullet x = gantry x - self._shift (the belt travel
+        # since the frame was last moved), see ``_substep``
+        self._shift = 0.0
+        self._slab_shift = 0.0
+        self._frame_v = 0.0
         self.estop = False
         self.chute_count = 0
         self.plc_watchdog_s: float | None = None
@@ -231,8 +237,17 @@ class World:
         pb.setCollisionFilterPair(self._fingers[0], self._fingers[1], -1, -1, 0)
 
     def _gripper_frame(self) -> tuple[np.ndarray, float]:
+        """The gripper's centre (3,) in pybullet coordinates, and its yaw."""
         pos = self.gantry.position
-        return np.array([pos["x"], pos["y"], pos["z"]]), pos["yaw"]
+        return np.array([pos["x"] - self._shift, pos["y"], pos["z"]]), pos["yaw"]
+
+    def _to_pb(self, pos) -> tuple[float, float, float]:
+        """Gantry-frame point -> pybullet coordinates (the belt frame)."""
+        return (float(pos[0]) - self._shift, float(pos[1]), float(pos[2]))
+
+    def _from_pb(self, pos) -> tuple[float, float, float]:
+        """pybullet coordinates -> gantry-frame point."""
+        return (float(pos[0]) + self._shift, float(pos[1]), float(pos[2]))
 
     def _finger_pose(self, s: float, w: float) -> tuple[tuple, tuple]:
         """Pose of finger ``s`` (-1 or +1) at opening ``w``: tip inner edge at
@@ -259,13 +274,13 @@ class World:
         pb = self._pb
         geo = self.config.gripper.geometry
         cur, cur_orn = pb.getBasePositionAndOrientation(body)
-        g = self.gantry.position
-        dx, dy = math.cos(g["yaw"]), math.sin(g["yaw"])
+        c, yaw = self._gripper_frame()
+        dx, dy = math.cos(yaw), math.sin(yaw)
         ex, ey, ez = cur[0] - pos[0], cur[1] - pos[1], cur[2] - pos[2]
         along = ex * dx + ey * dy
         off2 = (ex - along * dx) ** 2 + (ey - along * dy) ** 2 + ez * ez
         # the finger's tip along d as a half opening (m)
-        half = s * ((cur[0] - g["x"]) * dx + (cur[1] - g["y"]) * dy) - 0.5 * geo.finger_thickness
+        half = s * ((cur[0] - c[0]) * dx + (cur[1] - c[1]) * dy) - 0.5 * geo.finger_thickness
         dot = abs(sum(a * b for a, b in zip(cur_orn, orn, strict=True)))
         on_guide = off2 < 0.12 ** 2 and dot > _COS_HALF_25DEG
         if on_guide and -0.08 <= half <= 0.5 * geo.max_opening + 0.08:
@@ -300,7 +315,9 @@ class World:
         self.camera_intrinsics = Intrinsics(cc.width, cc.height, fy, fy,
                                             0.5 * cc.width, 0.5 * cc.height - 1.0)
         self._near, self._far = 0.3 * cc.min_range, cc.max_range * 1.2
-        self._view = self._pb.computeViewMatrix(tuple(eye), tuple(tgt), tuple(-down))
+        self._eye, self._tgt, self._up = tuple(eye), tuple(tgt), tuple(-down)
+        self._view = self._pb.computeViewMatrix(self._eye, self._tgt, self._up)
+        self._view_shift = 0.0
         self._proj = self._pb.computeProjectionMatrixFOV(cc.fov_v_deg, cc.width / cc.height,
                                                          self._near, self._far)
 
@@ -363,7 +380,7 @@ class World:
                     top = max(top, bz1)
             z = top + 0.5 * max(spec.extent) + 0.01
             orn = random_orientation(rng, flat=spec.kind in ("sheet", "wood", "metal"))
-            body = self._create_body(spec, (float(xy[0]), float(xy[1]), z), orn)
+            body = self._create_body(spec, self._to_pb((xy[0], xy[1], z)), orn)
             self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
             boxes.append((float(xy[0]), float(xy[1]), r, z - r, z + r))
 
@@ -392,7 +409,7 @@ class World:
         """Place one object (for tests and experiments); returns its id."""
         with self.lock:
             orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
-            body = self._create_body(spec, tuple(float(v) for v in pos), orn)
+            body = self._create_body(spec, self._to_pb(pos), orn)
             self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
             return body
 
@@ -425,13 +442,14 @@ class World:
         o.returned += 1
 
     def _unpark(self, o: _Obj, pos: tuple[float, float, float], where: str) -> None:
-        """Put a parked object back into the world at ``pos`` (random
-        orientation, at rest, awake)."""
+        """Put a parked object back into the world at ``pos`` (gantry frame;
+        random orientation, at rest, awake)."""
         orn = random_orientation(self._rng_drop, flat=o.spec.kind in ("sheet", "wood", "metal"))
         pb = self._pb
         pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
-        pb.resetBasePositionAndOrientation(o.body, pos, orn)
-        pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+        pb.resetBasePositionAndOrientation(o.body, self._to_pb(pos), orn)
+        # at rest in the gantry frame: in the belt frame it moves against the belt
+        pb.resetBaseVelocity(o.body, (-self._frame_v, 0, 0), (0, 0, 0))
         # a parked body sleeps; giving it its mass back does not wake it, and
         # a sleeping body would hang in the air forever
         pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
@@ -523,11 +541,16 @@ class World:
         pb.stepSimulation()
         self._steps += 1
         self._belt_pos += self._belt_speed * h
+        if self.config.belt_frame:
+            self._shift += self._belt_speed * h
         self._grasp_logic()
         if self._steps % 4 == 0:
             self._bookkeeping()
 
     def _drive_belt(self) -> None:
+        if self.config.belt_frame:
+            self._drive_belt_frame()
+            return
         pb = self._pb
         v = self._belt_speed
         if v > 0 and not self._belt_dynamic:
@@ -547,6 +570,30 @@ class World:
                 pb.changeDynamics(self._belt, -1,
                                   activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING)
                 self._belt_dynamic = False
+
+    def _drive_belt_frame(self) -> None:
+        """The belt frame: pybullet's coordinates travel with the belt, so the
+        belt surface and everything resting on it stand still (and sleep, and
+        freeze) while the belt runs; what stands in the gantry frame (the
+        fingers, the camera, the belt's ends) moves against it. The slab, a
+        static box, is moved back along its own length each sub-step, so its
+        ends stay where the belt's ends are. On a change of belt speed, bodies
+        touching nothing (in flight) keep their velocity in the gantry frame."""
+        pb = self._pb
+        v = self._belt_speed
+        if v != self._frame_v:
+            dv = v - self._frame_v
+            for o in self._objs.values():
+                if o.where in _PARKED or o.where == "held" or o.frozen:
+                    continue
+                if not pb.getContactPoints(bodyA=o.body):
+                    lin, ang = pb.getBaseVelocity(o.body)
+                    pb.resetBaseVelocity(o.body, (lin[0] - dv, lin[1], lin[2]), ang)
+            self._frame_v = v
+        if self._shift != self._slab_shift:
+            pb.resetBasePositionAndOrientation(self._belt, self._to_pb(self._belt_home),
+                                               (0, 0, 0, 1))
+            self._slab_shift = self._shift
 
     # ------------------------------------------------------------------ gripper
     def _gripper_pose_world(self):
@@ -594,7 +641,7 @@ class World:
             if self._calib_sphere is None:
                 return None
             c, _ = self._gripper_frame()
-            centre = (float(c[0]), float(c[1]), float(c[2] - self._calib_sphere[2]))
+            centre = self._from_pb((c[0], c[1], c[2] - self._calib_sphere[2]))
             return centre, self._calib_sphere[1]
 
     def _place_calibration_sphere(self) -> None:
@@ -762,9 +809,17 @@ class World:
                 continue
             if o.where == "held":
                 continue
-            x, y, z = pb.getBasePositionAndOrientation(o.body)[0]
-            if self.config.freeze_distance > 0:
-                self._freeze_lever(o, np.array([x, y, z]), tip)
+            xp, y, z = pb.getBasePositionAndOrientation(o.body)[0]
+            x = xp + self._shift
+            at_end = self._shift != 0.0 and not (b.x_start + _END_ZONE < x < b.x_end - _END_ZONE)
+            if at_end:
+                # near an end of the belt the slab moves under a body in the
+                # belt frame: it must not sleep there (it would hang in the air)
+                if o.frozen:
+                    self._thaw(o)
+                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+            elif self.config.freeze_distance > 0:
+                self._freeze_lever(o, np.array([xp, y, z]), tip)
             if z < -0.06:
                 if ch.x[0] <= x <= ch.x[1] and ch.y[0] <= y <= ch.y[1]:
                     self._park(o, "in_chute")
@@ -780,19 +835,20 @@ class World:
                 o.where = "working"
 
     def _freeze_lever(self, o: _Obj, pos: np.ndarray, tip: np.ndarray) -> None:
-        """Speed lever: while the belt stands, an object at rest farther than
-        ``freeze_distance`` from the gripper tip is made static; it thaws when
-        the gripper comes within 0.75 of that distance or the belt runs."""
+        """Speed lever: an object at rest (in the belt frame) farther than
+        ``freeze_distance`` from the gripper tip (``pos``, ``tip`` in pybullet
+        coordinates) is made static; it thaws when the gripper comes within
+        0.75 of that distance. Without ``belt_frame`` a running belt thaws
+        every object (they ride on the slab by friction)."""
         pb = self._pb
         d = float(np.linalg.norm(pos - tip))
         lim = self.config.freeze_distance
+        moving = self._belt_speed > 0 and not self.config.belt_frame
         if o.frozen:
-            if self._belt_speed > 0 or d < 0.75 * lim:
-                pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
-                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
-                o.frozen = False
+            if moving or d < 0.75 * lim:
+                self._thaw(o)
             return
-        if self._belt_speed > 0 or d < lim:
+        if moving or d < lim:
             return
         v, w = pb.getBaseVelocity(o.body)
         if sum(c * c for c in v) < 4e-4 and sum(c * c for c in w) < 0.05:
@@ -800,18 +856,26 @@ class World:
             pb.changeDynamics(o.body, -1, mass=0.0)
             o.frozen = True
 
+    def _thaw(self, o: _Obj) -> None:
+        pb = self._pb
+        pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
+        pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+        o.frozen = False
+
     def _thaw_all(self) -> None:
         for o in self._objs.values():
             if o.frozen:
-                self._pb.changeDynamics(o.body, -1, mass=o.spec.mass,
-                                        localInertiaDiagonal=o.inertia)
-                o.frozen = False
+                self._thaw(o)
 
     # ------------------------------------------------------------------ camera
     def render_depth(self) -> tuple[np.ndarray, float]:
         """Render the depth camera: ((H, W) float32 metres, 0 = invalid; t)."""
         with self.lock:
             cc = self.config.camera
+            if self._view_shift != self._shift:     # the camera stands in the gantry frame
+                self._view = self._pb.computeViewMatrix(self._to_pb(self._eye),
+                                                        self._to_pb(self._tgt), self._up)
+                self._view_shift = self._shift
             _, _, _, zbuf, _ = self._pb.getCameraImage(
                 cc.width, cc.height, self._view, self._proj, renderer=p.ER_TINY_RENDERER,
                 flags=p.ER_NO_SEGMENTATION_MASK)
@@ -861,16 +925,20 @@ class World:
             return None if self._grasp is None else self._grasp.body
 
     def object_pose(self, body: int) -> tuple[tuple, tuple]:
-        """Ground-truth pose (position of the centre of mass, quaternion xyzw)."""
+        """Ground-truth pose (position of the centre of mass in the gantry
+        frame, quaternion xyzw)."""
         with self.lock:
-            return self._pb.getBasePositionAndOrientation(body)
+            pos, orn = self._pb.getBasePositionAndOrientation(body)
+            return self._from_pb(pos), orn
 
     def object_ids(self) -> list[int]:
         return list(self._objs)
 
     def object_aabb(self, body: int) -> tuple[tuple, tuple]:
+        """Axis-aligned bounding box (lo (3,), hi (3,)) in the gantry frame, m."""
         with self.lock:
-            return self._pb.getAABB(body)
+            lo, hi = self._pb.getAABB(body)
+            return self._from_pb(lo), self._from_pb(hi)
 
     def object_spec(self, body: int) -> WasteSpec:
         return self._objs[body].spec

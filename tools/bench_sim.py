@@ -1,11 +1,18 @@
 """Benchmark of the simulated cell: real-time factor with an 80-object pile.
 
-Each configuration drops the default 80-object mix, then runs picks of
-random spots in the pile (belt standing, as while picking) and a belt run;
-prints a table (median over picks) and ends with one JSON line with
-``realtime_factor`` and ``pick_wall_s`` of the default configuration.
+Each configuration drops the default 80-object mix, then makes picks aimed
+at random objects in the working area (ground truth, as
+``tools/oracle_picks.py`` aims; ``stage1_loop.pick_motion`` through the sim
+backends) twice: with the belt standing, and with the belt running at
+``--belt-speed`` while the gantry picks and for ``--idle`` s while it stands
+(continuous mode). Real-time factor = simulated s / wall s of each phase.
+The configurations run round-robin ``--repeats`` times (the machine is
+shared: compare them as ratios within one run); the table gives medians
+over the repeats and ends with one JSON line with ``realtime_factor``
+(belt standing) and ``realtime_factor_belt`` (belt running) of the default
+configuration.
 
-    python tools/bench_sim.py [--picks N] [--quick]
+    python tools/bench_sim.py [--picks N] [--repeats R] [--quick]
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from oracle_picks import aim
 from stage1_loop import pick_motion
 
 from drivers.gantry.sim import SimGantry
@@ -30,73 +38,111 @@ from drivers.sim.config import WorldConfig
 from drivers.sim.waste import ObjectMix
 from drivers.sim.world import World
 
+DEFAULT = "belt frame + sleep + freeze (default)"
 CONFIGS = {
-    "naive 1/240 s, no sleep": dict(physics_dt=1 / 240, sleeping=False, freeze_distance=0.0),
-    "1/240 s + sleep": dict(physics_dt=1 / 240, sleeping=True, freeze_distance=0.0),
-    "1/240 s + sleep + freeze (default)": dict(),
-    "1/120 s + sleep + freeze": dict(physics_dt=1 / 120),
+    "slab belt, no sleep, no freeze": dict(belt_frame=False, sleeping=False, freeze_distance=0.0),
+    "slab belt + sleep + freeze": dict(belt_frame=False),
+    "belt frame + sleep, no freeze": dict(freeze_distance=0.0),
+    DEFAULT: dict(),
+    "belt frame, 1/120 s": dict(physics_dt=1 / 120),
 }
 
 
-async def picks(world: World, n: int, rng) -> list[tuple[float, float]]:
+async def _picks(world: World, g: SimGantry, gr: SimGripper, n: int, rng) -> list[tuple]:
+    """``n`` picks of random working-area objects: (wall s, sim s, success) each."""
+    out = []
+    for _ in range(n):
+        gt = world.ground_truth()
+        working = sorted(b for b, v in gt.items() if v["where"] == "working")
+        if not working:
+            break
+        x, y, z, yaw, opening = aim(world, int(rng.choice(working)))
+        h = dict(x=x, y=y, z=z, angle=yaw, opening=opening, extra=0.0)
+        w0, t0 = time.perf_counter(), world.t
+        ok, _ = await pick_motion(g, gr, h, world.config.chute.throw)
+        out.append((time.perf_counter() - w0, world.t - t0, ok))
+    return out
+
+
+async def _run(world: World, n: int, belt_speed: float, idle: float) -> dict:
     g, gr = SimGantry(world), SimGripper(world)
     await g.connect()
     await gr.connect()
     await g.home()
-    out = []
-    for _ in range(n):
-        h = dict(x=rng.uniform(0.3, 1.2), y=rng.uniform(0.25, 0.75), z=0.02,
-                 angle=rng.uniform(0, np.pi), opening=0.08, extra=0.04)
-        w0, t0 = time.perf_counter(), world.t
-        await pick_motion(g, gr, h, world.config.chute.throw)
-        out.append((time.perf_counter() - w0, world.t - t0))
-    return out
+    rng = np.random.default_rng(0)
+    stand = await _picks(world, g, gr, n, rng)
+    world.set_belt_speed(belt_speed)
+    belt = await _picks(world, g, gr, n, rng)
+    w0, t0 = time.perf_counter(), world.t
+    world.step(idle)
+    idle_row = (time.perf_counter() - w0, world.t - t0)
+    world.set_belt_speed(0.0)
+
+    def rtf(rows):
+        return sum(r[1] for r in rows) / max(sum(r[0] for r in rows), 1e-9)
+
+    return {"rtf_stand": rtf(stand), "rtf_belt": rtf([*belt, idle_row]),
+            "rtf_belt_idle": idle_row[1] / idle_row[0],
+            "pick_wall_s": float(np.median([r[0] for r in stand])),
+            "pick_sim_s": float(np.median([r[1] for r in stand])),
+            "pick_wall_belt_s": float(np.median([r[0] for r in belt])),
+            "success_stand": float(np.mean([r[2] for r in stand])),
+            "success_belt": float(np.mean([r[2] for r in belt]))}
 
 
-def bench(name: str, kw: dict, n_picks: int, count: int) -> dict:
+def bench(kw: dict, n_picks: int, count: int, belt_speed: float, idle: float) -> dict:
     mix = ObjectMix.load().model_copy(update={"count": count})
     w0 = time.perf_counter()
     world = World(WorldConfig(**kw), seed=0, objects=mix)
     build = time.perf_counter() - w0
-    rows = asyncio.run(picks(world, n_picks, np.random.default_rng(0)))
-    wall = np.array([r[0] for r in rows])
-    sim = np.array([r[1] for r in rows])
-    world.set_belt_speed(0.2)
-    b0 = time.perf_counter()
-    world.step(2.0)
-    belt_rtf = 2.0 / (time.perf_counter() - b0)
-    world.set_belt_speed(0.0)
-    r = []
-    for _ in range(5):
-        r0 = time.perf_counter()
-        world.render_depth()
-        r.append(time.perf_counter() - r0)
-    world.close()
-    return {"config": name, "build_s": build, "pick_wall_s": float(np.median(wall)),
-            "pick_sim_s": float(np.median(sim)), "realtime_factor": float(sim.sum() / wall.sum()),
-            "belt_rtf": belt_rtf, "render_s": float(np.median(r))}
+    try:
+        res = asyncio.run(_run(world, n_picks, belt_speed, idle))
+        r = []
+        for _ in range(3):
+            r0 = time.perf_counter()
+            world.render_depth()
+            r.append(time.perf_counter() - r0)
+    finally:
+        world.close()
+    return {"build_s": build, **res, "render_s": float(np.median(r))}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--picks", type=int, default=10)
+    ap.add_argument("--picks", type=int, default=6, help="picks per phase")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--objects", type=int, default=80)
-    ap.add_argument("--quick", action="store_true", help="3 picks, default config only")
+    ap.add_argument("--belt-speed", type=float, default=0.05, help="m/s (the daemon's default)")
+    ap.add_argument("--idle", type=float, default=3.0, help="s of belt running, gantry standing")
+    ap.add_argument("--config", action="append", choices=list(CONFIGS),
+                    help="run only these configurations (repeatable)")
+    ap.add_argument("--quick", action="store_true", help="2 picks, 1 repeat, default only")
     a = ap.parse_args(argv)
-    names = ["1/240 s + sleep + freeze (default)"] if a.quick else list(CONFIGS)
-    n = 3 if a.quick else a.picks
-    res = [bench(k, CONFIGS[k], n, a.objects) for k in names]
-    print(f"{'config':36} {'build s':>8} {'pick wall s':>11} {'pick sim s':>10} "
-          f"{'RTF picking':>11} {'RTF belt':>8} {'render s':>8}")
-    for r in res:
-        print(f"{r['config']:36} {r['build_s']:8.2f} {r['pick_wall_s']:11.3f} "
-              f"{r['pick_sim_s']:10.2f} {r['realtime_factor']:11.1f} {r['belt_rtf']:8.1f} "
-              f"{r['render_s']:8.3f}")
-    d = next(r for r in res if "default" in r["config"])
-    print(json.dumps({"objects": a.objects, "realtime_factor": round(d["realtime_factor"], 2),
+    names = a.config or list(CONFIGS)
+    if a.quick:
+        names, a.picks, a.repeats = [DEFAULT], 2, 1
+    runs: dict[str, list[dict]] = {k: [] for k in names}
+    for _ in range(a.repeats):
+        for k in names:
+            runs[k].append(bench(CONFIGS[k], a.picks, a.objects, a.belt_speed, a.idle))
+    med = {k: {f: float(np.median([r[f] for r in rs])) for f in rs[0]} for k, rs in runs.items()}
+    base = med[names[0]]
+    print(f"{'config':38} {'build s':>7} {'pick wall s':>11} {'RTF stand':>9} "
+          f"{'RTF belt':>8} {'x first':>7} {'belt idle':>9} {'ok stand':>8} {'ok belt':>7} "
+          f"{'render s':>8}")
+    for k, m in med.items():
+        print(f"{k:38} {m['build_s']:7.2f} {m['pick_wall_s']:11.3f} {m['rtf_stand']:9.1f} "
+              f"{m['rtf_belt']:8.1f} {m['rtf_belt'] / base['rtf_belt']:7.2f} "
+              f"{m['rtf_belt_idle']:9.1f} {m['success_stand']:8.2f} {m['success_belt']:7.2f} "
+              f"{m['render_s']:8.3f}")
+    d = med.get(DEFAULT, base)
+    print(json.dumps({"objects": a.objects, "repeats": a.repeats, "picks": a.picks,
+                      "belt_speed": a.belt_speed,
+                      "realtime_factor": round(d["rtf_stand"], 2),
+                      "realtime_factor_belt": round(d["rtf_belt"], 2),
+                      "belt_realtime_factor": round(d["rtf_belt_idle"], 2),
                       "pick_wall_s": round(d["pick_wall_s"], 4),
                       "pick_sim_s": round(d["pick_sim_s"], 3),
-                      "belt_realtime_factor": round(d["belt_rtf"], 2),
                       "render_s": round(d["render_s"], 4)}))
     return 0
 

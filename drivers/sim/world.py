@@ -23,6 +23,7 @@ Decisions (measured, see docs/sim.md):
 from __future__ import annotations
 
 import collections
+import functools
 import math
 import threading
 import time
@@ -60,6 +61,7 @@ class _Obj:
     lost: int = 0
     returned: int = 0
     frozen: bool = False
+    frozen_at: tuple[float, float, float] = (0.0, 0.0, 0.0)   # pybullet coordinates
 
 
 @dataclass
@@ -149,6 +151,11 @@ class World:
             self._pb = bullet_client.BulletClient(
                 connection_mode=p.GUI if cfg.gui else p.DIRECT)
         pb = self._pb
+        cid = pb._client
+        # the hot calls bound once (the client's __getattr__ wraps every call)
+        self._pose_of = functools.partial(p.getBasePositionAndOrientation, physicsClientId=cid)
+        self._vel_of = functools.partial(p.getBaseVelocity, physicsClientId=cid)
+        self._move_constraint = functools.partial(p.changeConstraint, physicsClientId=cid)
         pb.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt,
                                      numSolverIterations=cfg.solver_iterations,
                                      deterministicOverlappingPairs=1)
@@ -254,13 +261,15 @@ class World:
         s*w/2 along the closing direction, lifted on the arc by ``lift(w)``.
         Parallelogram fingers: the pads stay vertical while the tips swing."""
         geo = self.config.gripper.geometry
-        c, yaw = self._gripper_frame()
-        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-        tip = c + d * s * (0.5 * w + 0.5 * geo.finger_thickness)
-        tip[2] += float(geo.lift(w))
-        centre = tip + np.array([0.0, 0.0, 0.5 * geo.finger_length])
-        orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
-        return tuple(float(v) for v in centre), orn
+        g = self.gantry.position
+        yaw = g["yaw"]
+        off = s * (0.5 * w + 0.5 * geo.finger_thickness)
+        L = geo.finger_length
+        wc = min(max(w, 0.0), geo.max_opening)
+        lift = L - math.sqrt(L * L - 0.25 * wc * wc)          # FingerGeometry.lift
+        centre = (g["x"] - self._shift + math.cos(yaw) * off, g["y"] + math.sin(yaw) * off,
+                  g["z"] + lift + 0.5 * L)
+        return centre, (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
 
     def _keep_finger_on_guide(self, s: float, body: int, pos: tuple, orn: tuple) -> None:
         """A real finger moves only along its closing direction, up to the
@@ -273,7 +282,7 @@ class World:
         counted in ``finger_resets``."""
         pb = self._pb
         geo = self.config.gripper.geometry
-        cur, cur_orn = pb.getBasePositionAndOrientation(body)
+        cur, cur_orn = self._pose_of(body)
         c, yaw = self._gripper_frame()
         dx, dy = math.cos(yaw), math.sin(yaw)
         ex, ey, ez = cur[0] - pos[0], cur[1] - pos[1], cur[2] - pos[2]
@@ -531,7 +540,7 @@ class World:
         w_drive = self._w_cmd if self._grasp is None else max(self._w_cmd, self._grasp.width)
         for s, cid, body in zip((-1.0, 1.0), self._finger_cids, self._fingers, strict=True):
             pos, orn = self._finger_pose(s, w_drive)
-            pb.changeConstraint(cid, pos, orn, maxForce=f_grip)
+            self._move_constraint(cid, pos, orn, maxForce=f_grip)
             self._keep_finger_on_guide(s, body, pos, orn)
         self._drive_belt()
         if self._grasp is not None:
@@ -651,16 +660,17 @@ class World:
             body, (float(c[0]), float(c[1]), float(c[2] - offset)), (0.0, 0.0, 0.0, 1.0))
 
     def _opening_true(self) -> float:
-        pb = self._pb
         geo = self.config.gripper.geometry
-        _, yaw = self._gripper_frame()
-        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        yaw = self.gantry.position["yaw"]
+        h = 0.5 * geo.finger_length
         tips = []
         for body in self._fingers:
-            pos, orn = pb.getBasePositionAndOrientation(body)
-            R = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            tips.append(np.array(pos) - 0.5 * geo.finger_length * R[:, 2])
-        return max(0.0, float(np.dot(tips[1] - tips[0], d)) - geo.finger_thickness)
+            (px, py, _), (qx, qy, qz, qw) = self._pose_of(body)
+            # tip = centre - h * (the body's z axis), z axis from the quaternion
+            tips.append((px - h * 2.0 * (qx * qz + qw * qy), py - h * 2.0 * (qy * qz - qw * qx)))
+        along = ((tips[1][0] - tips[0][0]) * math.cos(yaw)
+                 + (tips[1][1] - tips[0][1]) * math.sin(yaw))
+        return max(0.0, along - geo.finger_thickness)
 
     def gripper_opening(self) -> float:
         """The opening sensor: tip-to-tip opening (m) with Gaussian noise."""
@@ -797,7 +807,7 @@ class World:
     def _bookkeeping(self) -> None:
         b, ch = self.config.belt, self.config.chute
         pb = self._pb
-        tip, _ = self._gripper_frame()
+        tip = tuple(float(v) for v in self._gripper_frame()[0])
         for o in self._objs.values():
             if o.where in _PARKED:
                 # the merry-go-round is part of the line: it delivers only
@@ -809,7 +819,8 @@ class World:
                 continue
             if o.where == "held":
                 continue
-            xp, y, z = pb.getBasePositionAndOrientation(o.body)[0]
+            # a frozen body is static: it stays where it froze
+            xp, y, z = o.frozen_at if o.frozen else self._pose_of(o.body)[0]
             x = xp + self._shift
             at_end = self._shift != 0.0 and not (b.x_start + _END_ZONE < x < b.x_end - _END_ZONE)
             if at_end:
@@ -819,7 +830,7 @@ class World:
                     self._thaw(o)
                 pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
             elif self.config.freeze_distance > 0:
-                self._freeze_lever(o, np.array([xp, y, z]), tip)
+                self._freeze_lever(o, (xp, y, z), tip)
             if z < -0.06:
                 if ch.x[0] <= x <= ch.x[1] and ch.y[0] <= y <= ch.y[1]:
                     self._park(o, "in_chute")
@@ -834,14 +845,14 @@ class World:
             else:
                 o.where = "working"
 
-    def _freeze_lever(self, o: _Obj, pos: np.ndarray, tip: np.ndarray) -> None:
+    def _freeze_lever(self, o: _Obj, pos: tuple, tip: tuple) -> None:
         """Speed lever: an object at rest (in the belt frame) farther than
         ``freeze_distance`` from the gripper tip (``pos``, ``tip`` in pybullet
         coordinates) is made static; it thaws when the gripper comes within
         0.75 of that distance. Without ``belt_frame`` a running belt thaws
         every object (they ride on the slab by friction)."""
         pb = self._pb
-        d = float(np.linalg.norm(pos - tip))
+        d = math.dist(pos, tip)
         lim = self.config.freeze_distance
         moving = self._belt_speed > 0 and not self.config.belt_frame
         if o.frozen:
@@ -850,11 +861,12 @@ class World:
             return
         if moving or d < lim:
             return
-        v, w = pb.getBaseVelocity(o.body)
+        v, w = self._vel_of(o.body)
         if sum(c * c for c in v) < 4e-4 and sum(c * c for c in w) < 0.05:
             pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
             pb.changeDynamics(o.body, -1, mass=0.0)
             o.frozen = True
+            o.frozen_at = pos
 
     def _thaw(self, o: _Obj) -> None:
         pb = self._pb

@@ -183,3 +183,35 @@ def test_picks_on_the_running_belt_succeed_as_often_in_the_belt_frame_as_on_the_
     assert all(m >= 4 for r in res.values() for m, _ in r), res
     assert share[False] >= 0.6, res
     assert abs(share[True] - share[False]) <= 0.2, (share, res)
+
+
+def _grazing_reference(z, K, cos_max):
+    """The grazing-angle mask as first written: stacked (H, W, 3) points, np.cross."""
+    u = (np.arange(z.shape[1]) - K.cx) / K.fx
+    v = (np.arange(z.shape[0]) - K.cy) / K.fy
+    P = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+    du, dv = np.zeros_like(P), np.zeros_like(P)
+    fu, bu = P[:, 2:] - P[:, 1:-1], P[:, 1:-1] - P[:, :-2]
+    du[:, 1:-1] = np.where((np.abs(fu[..., 2]) < np.abs(bu[..., 2]))[..., None], fu, bu)
+    fv, bv = P[2:] - P[1:-1], P[1:-1] - P[:-2]
+    dv[1:-1] = np.where((np.abs(fv[..., 2]) < np.abs(bv[..., 2]))[..., None], fv, bv)
+    nrm = np.cross(du, dv)
+    norms = np.linalg.norm(nrm, axis=-1) * np.linalg.norm(P, axis=-1) + 1e-12
+    return np.abs((nrm * P).sum(-1)) / norms < cos_max
+
+
+def test_the_per_component_grazing_mask_equals_the_stacked_one():
+    # the capture's grazing-angle test was rewritten per component for speed:
+    # on a rendered pile (belt edges, object sides, depth edges) it marks the
+    # same pixels, and a fair share of them
+    w = World(seed=0, objects=ObjectMix.load().model_copy(update={"count": 30}))
+    try:
+        depth, _ = w.render_depth()
+        z = depth.astype(np.float64)
+        z[z == 0] = 3.0
+        c = math.cos(math.radians(w.config.camera.grazing_deg))
+        got, want = w._grazing(z, c), _grazing_reference(z, w.camera_intrinsics, c)
+        assert 0.001 < want.mean() < 0.5
+        assert np.array_equal(got, want)
+    finally:
+        w.close()

@@ -897,30 +897,48 @@ class World:
         n, f = self._near, self._far
         z = f * n / (f - (f - n) * zb)
         valid = (zb < 1.0 - 1e-7) & (z >= cc.min_range) & (z <= cc.max_range)
-        # grazing angles: surface normal from back-projected neighbours vs. the ray
-        K = self.camera_intrinsics
-        u = (np.arange(cc.width) - K.cx) / K.fx
-        v = (np.arange(cc.height) - K.cy) / K.fy
-        X = z * u[None, :]
-        Y = z * v[:, None]
-        P = np.stack([X, Y, z], axis=-1)
-        du = np.zeros_like(P)
-        dv = np.zeros_like(P)
-        # one-sided differences toward the neighbour of closer depth, so that
-        # depth edges (an object in front of the belt) are not taken as surfaces
-        fu, bu = P[:, 2:] - P[:, 1:-1], P[:, 1:-1] - P[:, :-2]
-        du[:, 1:-1] = np.where((np.abs(fu[..., 2]) < np.abs(bu[..., 2]))[..., None], fu, bu)
-        fv, bv = P[2:] - P[1:-1], P[1:-1] - P[:-2]
-        dv[1:-1] = np.where((np.abs(fv[..., 2]) < np.abs(bv[..., 2]))[..., None], fv, bv)
-        nrm = np.cross(du, dv)
-        norms = np.linalg.norm(nrm, axis=-1) * np.linalg.norm(P, axis=-1) + 1e-12
-        cosang = np.abs((nrm * P).sum(-1)) / norms
-        valid &= ~(cosang < math.cos(math.radians(cc.grazing_deg)))
+        valid &= ~self._grazing(z, math.cos(math.radians(cc.grazing_deg)))
         valid &= rng.random(z.shape) >= cc.dropout
         noisy = z + rng.normal(size=z.shape) * (cc.noise_k * z * z)
         noisy = np.round(noisy / cc.quantum) * cc.quantum
         out = np.where(valid, noisy, 0.0).astype(np.float32)
         return out, t
+
+    def _grazing(self, z: np.ndarray, cos_max: float) -> np.ndarray:
+        """(H, W) bool: pixels whose surface normal (from back-projected
+        neighbours) is more than acos(cos_max) from the ray, and the border
+        (no normal there). Per component, on the interior only: the stacked
+        (H, W, 3) arrays with np.cross took two thirds of a capture."""
+        K = self.camera_intrinsics
+        h, w = z.shape
+        u = (np.arange(w) - K.cx) / K.fx
+        v = (np.arange(h) - K.cy) / K.fy
+        X, Y = z * u[None, :], z * v[:, None]
+        c = (slice(1, -1), slice(1, -1))
+
+        def diff(a, axis, fwd):
+            # one-sided difference along axis (1: u, 0: v) on the interior
+            if axis == 1:
+                return a[1:-1, 2:] - a[1:-1, 1:-1] if fwd else a[1:-1, 1:-1] - a[1:-1, :-2]
+            return a[2:, 1:-1] - a[1:-1, 1:-1] if fwd else a[1:-1, 1:-1] - a[:-2, 1:-1]
+
+        d = []
+        for axis in (1, 0):
+            # toward the neighbour of closer depth, so that depth edges (an
+            # object in front of the belt) are not taken as surfaces
+            fz, bz = diff(z, axis, True), diff(z, axis, False)
+            m = np.abs(fz) < np.abs(bz)
+            d.append([np.where(m, diff(X, axis, True), diff(X, axis, False)),
+                      np.where(m, diff(Y, axis, True), diff(Y, axis, False)),
+                      np.where(m, fz, bz)])
+        (a0, a1, a2), (b0, b1, b2) = d
+        n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        P0, P1, P2 = X[c], Y[c], z[c]
+        norms = (np.sqrt(n0 * n0 + n1 * n1 + n2 * n2) * np.sqrt(P0 * P0 + P1 * P1 + P2 * P2)
+                 + 1e-12)
+        out = np.ones(z.shape, dtype=bool)
+        out[c] = np.abs(n0 * P0 + n1 * P1 + n2 * P2) / norms < cos_max
+        return out
 
     # ------------------------------------------------------------------ truth
     def ground_truth(self) -> dict[int, dict]:

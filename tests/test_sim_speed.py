@@ -31,13 +31,20 @@ def _box(m=0.3, he=(0.03, 0.05, 0.025), mu=0.7):
     return WasteSpec("brick", [Part("box", half_extents=he)], m, mu, tuple(2 * v for v in he))
 
 
-@pytest.mark.parametrize("belt_frame", FRAMES)
-def test_a_pile_rides_the_running_belt_by_the_belt_travel_and_stays_on_it(belt_frame):
+@pytest.mark.parametrize("belt_frame", [*FRAMES, pytest.param("rebase", id="belt-frame-rebased")])
+def test_a_pile_rides_the_running_belt_by_the_belt_travel_and_stays_on_it(belt_frame,
+                                                                         monkeypatch):
     # 40 objects settled in piles; 4 s at 0.1 m/s. Belt frame: every object
     # still on the belt moved by the belt's travel within 3 mm along, 3 mm
     # across and up or down (none sank into the belt). The slab belt carries
     # by friction and lets stacked objects slip back (measured up to 30 mm of
-    # 0.4 m): only its median is held to 5 mm
+    # 0.4 m): only its median is held to 5 mm. Rebased: the belt frame moved
+    # back onto the gantry frame every 5 cm of travel (every 5 m in use)
+    rebased = belt_frame == "rebase"
+    if rebased:
+        import drivers.sim.world as world_module
+        monkeypatch.setattr(world_module, "_REBASE", 0.05)
+        belt_frame = True
     w = World(WorldConfig(belt_frame=belt_frame), seed=1,
               objects=ObjectMix.load().model_copy(update={"count": 40}))
     try:
@@ -61,6 +68,8 @@ def test_a_pile_rides_the_running_belt_by_the_belt_travel_and_stays_on_it(belt_f
             assert np.median(along) < 0.005, np.median(along)
             assert along.max() < 0.05
         assert all(w.object_pose(b)[0][2] > 0.0 for b in on)      # none fell through
+        if belt_frame:                         # 0.4 m of travel, unless rebased
+            assert (w._shift < 0.06) == rebased
         if belt_frame:
             lo = np.array([w.object_aabb(b)[0][2] for b in on])
             assert (lo > lo0 - 0.003).all()

@@ -7,10 +7,13 @@ hold ``world.lock``. Units: metres, radians, seconds; gantry frame (x along
 travel, y across, z up, belt surface z = 0).
 
 Decisions (measured, see docs/sim.md):
-- Belt: a heavy dynamic slab whose pose is reset and whose velocity is set
-  to the belt speed every sub-step, so friction carries objects and whole
-  piles; when the belt stands still the slab is made static so resting
-  bodies can sleep (the main speed lever).
+- Belt (``belt_frame``, the default): pybullet's coordinates travel with
+  the belt (pybullet x = gantry x - belt travel), so objects resting on the
+  running belt stand still there and can sleep and freeze; the fingers, the
+  camera and the belt's ends move against the belt. Facade calls take and
+  give gantry-frame positions. Without it: a heavy dynamic slab whose
+  velocity is set to the belt speed every sub-step carries objects by
+  friction (every object awake while the belt runs).
 - Gripper: two finger bodies, each pulled to its pose by a fixed constraint
   whose force is limited to the grip force, so fingers stop on objects
   (compliant, force-limited, position-controlled). Holding is decided by a
@@ -48,6 +51,7 @@ _PARK_Z = -50.0
 _BELT_MASS = 1e5
 _PARKED = ("in_chute", "floor", "lost", "cleared")
 _END_ZONE = 0.3   # m from a belt end where bodies are kept awake in the belt frame
+_REBASE = 5.0     # m of belt travel after which the belt frame is moved back
 
 
 @dataclass
@@ -295,7 +299,7 @@ class World:
         if on_guide and -0.08 <= half <= 0.5 * geo.max_opening + 0.08:
             return
         pb.resetBasePositionAndOrientation(body, pos, orn)
-        pb.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        pb.resetBaseVelocity(body, (-self._frame_v, 0.0, 0.0), (0.0, 0.0, 0.0))
         self.finger_resets += 1
 
     def grip_force(self, w: float) -> float:
@@ -517,6 +521,8 @@ class World:
         cfg = self.config
         h = cfg.physics_dt
         pb = self._pb
+        if self._shift > _REBASE:
+            self._rebase()
         if self.estop:
             self.gantry.halt()
             self._belt_speed = 0.0
@@ -579,6 +585,26 @@ class World:
                 pb.changeDynamics(self._belt, -1,
                                   activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING)
                 self._belt_dynamic = False
+
+    def _rebase(self) -> None:
+        """Move the belt frame back onto the gantry frame: every body in the
+        cell (not the parked ones) moves by the travel so far, velocities
+        kept, so nothing moves relative to anything else; pybullet's
+        coordinates (and the renderer's floats) stay small in long runs."""
+        pb, dx = self._pb, self._shift
+        bodies = [o for o in self._objs.values() if o.where not in _PARKED]
+        for o in bodies:
+            pos, orn = self._pose_of(o.body)
+            pb.resetBasePositionAndOrientation(o.body, (pos[0] + dx, pos[1], pos[2]), orn)
+            if o.frozen:
+                fx, fy, fz = o.frozen_at
+                o.frozen_at = (fx + dx, fy, fz)
+        for body in self._fingers:
+            pos, orn = self._pose_of(body)
+            pb.resetBasePositionAndOrientation(body, (pos[0] + dx, pos[1], pos[2]), orn)
+        self._shift = 0.0
+        if self._calib_sphere is not None:
+            self._place_calibration_sphere()
 
     def _drive_belt_frame(self) -> None:
         """The belt frame: pybullet's coordinates travel with the belt, so the

@@ -10,7 +10,7 @@ The configurations run round-robin ``--repeats`` times (the machine is
 shared: compare them as ratios within one run); the table gives medians
 over the repeats and ends with one JSON line with ``realtime_factor``
 (belt standing) and ``realtime_factor_belt`` (belt running) of the default
-configuration.
+configuration, and both per configuration (``configs``).
 
     python tools/bench_sim.py [--picks N] [--repeats R] [--quick]
 """
@@ -143,7 +143,10 @@ def main(argv=None) -> int:
                       "belt_realtime_factor": round(d["rtf_belt_idle"], 2),
                       "pick_wall_s": round(d["pick_wall_s"], 4),
                       "pick_sim_s": round(d["pick_sim_s"], 3),
-                      "render_s": round(d["render_s"], 4)}))
+                      "render_s": round(d["render_s"], 4),
+                      "configs": {k: {"realtime_factor": round(m["rtf_stand"], 2),
+                                      "realtime_factor_belt": round(m["rtf_belt"], 2)}
+                                  for k, m in med.items()}}))
     return 0
 
 

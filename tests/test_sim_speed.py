@@ -77,12 +77,15 @@ def test_a_pile_rides_the_running_belt_by_the_belt_travel_and_stays_on_it(belt_f
         w.close()
 
 
+@pytest.mark.parametrize("freeze", [pytest.param(0.45, id="frozen"),
+                                    pytest.param(0.0, id="asleep")])
 @pytest.mark.parametrize("belt_frame", FRAMES)
-def test_a_resting_box_carried_past_the_belt_end_falls_off(belt_frame):
-    # the box sleeps (and is frozen, far from the gripper) before the belt
+def test_a_resting_box_carried_past_the_belt_end_falls_off(belt_frame, freeze):
+    # the box is frozen (far from the gripper) or asleep before the belt
     # starts; in the belt frame the slab's end moves under it, and a sleeping
     # or frozen body there would hang in the air past the end
-    w = World(WorldConfig(belt_frame=belt_frame), seed=0, objects=EMPTY)
+    w = World(WorldConfig(belt_frame=belt_frame, freeze_distance=freeze), seed=0,
+              objects=EMPTY)
     try:
         b = w.add_object(_box(), (w.config.belt.x_end - 0.8, 0.5, 0.026))
         w.step(3.0)

@@ -848,10 +848,12 @@ class World:
             # a frozen body is static: it stays where it froze
             xp, y, z = o.frozen_at if o.frozen else self._pose_of(o.body)[0]
             x = xp + self._shift
-            at_end = self._shift != 0.0 and not (b.x_start + _END_ZONE < x < b.x_end - _END_ZONE)
+            at_end = (self._belt_speed > 0 and self.config.belt_frame
+                      and not b.x_start + _END_ZONE < x < b.x_end - _END_ZONE)
             if at_end:
-                # near an end of the belt the slab moves under a body in the
-                # belt frame: it must not sleep there (it would hang in the air)
+                # near an end of the running belt the slab moves under a body
+                # in the belt frame: it must not sleep there (it would hang
+                # in the air)
                 if o.frozen:
                     self._thaw(o)
                 pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)

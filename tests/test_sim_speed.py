@@ -227,3 +227,37 @@ def test_the_per_component_grazing_mask_equals_the_stacked_one():
         assert np.array_equal(got, want)
     finally:
         w.close()
+
+
+def test_the_camera_sees_a_carried_box_where_it_is_in_the_gantry_frame():
+    # the camera stands in the gantry frame: after 0.4 m of belt travel (the
+    # belt frame 0.4 m from the gantry frame) the box's top face renders at
+    # its ground-truth place, and the belt beside it at belt height
+    from drivers.sim.config import CameraConfig
+    cfg = WorldConfig(camera=CameraConfig(noise_k=0.0, dropout=0.0, quantum=1e-6))
+    w = World(cfg, seed=0, objects=EMPTY)
+    try:
+        he = (0.1, 0.08, 0.05)
+        b = w.add_object(_box(m=2.0, he=he), (0.35, 0.45, he[2]))
+        w.step(0.5)
+        w.set_belt_speed(0.2)
+        w.step(2.0)
+        w.set_belt_speed(0.0)
+        w.step(0.2)
+        (x, y, _), _ = w.object_pose(b)
+        assert x == pytest.approx(0.75, abs=0.005)
+        depth, _ = w.render_depth()
+        T = np.linalg.inv(w.camera_pose)
+        K = w.camera_intrinsics
+        gx, gy = np.meshgrid(np.linspace(-0.7, 0.7, 4), np.linspace(-0.7, 0.7, 4))
+        top = np.column_stack([x + gx.ravel() * he[0], y + gy.ravel() * he[1],
+                               np.full(16, 2 * he[2])])
+        belt = np.array([[0.3, 0.2, 0.0], [1.2, 0.8, 0.0]])
+        for pts in (top, belt):
+            pc = (T[:3, :3] @ pts.T + T[:3, 3:4]).T
+            u = K.fx * pc[:, 0] / pc[:, 2] + K.cx
+            v = K.fy * pc[:, 1] / pc[:, 2] + K.cy
+            got = depth[np.round(v).astype(int), np.round(u).astype(int)]
+            assert np.allclose(got, pc[:, 2], atol=0.004)
+    finally:
+        w.close()

@@ -7,10 +7,13 @@ hold ``world.lock``. Units: metres, radians, seconds; gantry frame (x along
 travel, y across, z up, belt surface z = 0).
 
 Decisions (measured, see docs/sim.md):
-- Belt: a heavy dynamic slab whose pose is reset and whose velocity is set
-  to the belt speed every sub-step, so friction carries objects and whole
-  piles; when the belt stands still the slab is made static so resting
-  bodies can sleep (the main speed lever).
+- Belt (``belt_frame``, the default): pybullet's coordinates travel with
+  the belt (pybullet x = gantry x - belt travel), so objects resting on the
+  running belt stand still there and can sleep and freeze; the fingers, the
+  camera and the belt's ends move against the belt. Facade calls take and
+  give gantry-frame positions. Without it: a heavy dynamic slab whose
+  velocity is set to the belt speed every sub-step carries objects by
+  friction (every object awake while the belt runs).
 - Gripper: two finger bodies, each pulled to its pose by a fixed constraint
   whose force is limited to the grip force, so fingers stop on objects
   (compliant, force-limited, position-controlled). Holding is decided by a
@@ -23,6 +26,7 @@ Decisions (measured, see docs/sim.md):
 from __future__ import annotations
 
 import collections
+import functools
 import math
 import threading
 import time
@@ -46,6 +50,8 @@ G = 9.81
 _PARK_Z = -50.0
 _BELT_MASS = 1e5
 _PARKED = ("in_chute", "floor", "lost", "cleared")
+_END_ZONE = 0.3   # m from a belt end where bodies are kept awake in the belt frame
+_REBASE = 5.0     # m of belt travel after which the belt frame is moved back
 
 
 @dataclass
@@ -59,6 +65,7 @@ class _Obj:
     lost: int = 0
     returned: int = 0
     frozen: bool = False
+    frozen_at: tuple[float, float, float] = (0.0, 0.0, 0.0)   # pybullet coordinates
 
 
 @dataclass
@@ -148,6 +155,11 @@ class World:
             self._pb = bullet_client.BulletClient(
                 connection_mode=p.GUI if cfg.gui else p.DIRECT)
         pb = self._pb
+        cid = pb._client
+        # the hot calls bound once (the client's __getattr__ wraps every call)
+        self._pose_of = functools.partial(p.getBasePositionAndOrientation, physicsClientId=cid)
+        self._vel_of = functools.partial(p.getBaseVelocity, physicsClientId=cid)
+        self._move_constraint = functools.partial(p.changeConstraint, physicsClientId=cid)
         pb.setPhysicsEngineParameter(fixedTimeStep=cfg.physics_dt,
                                      numSolverIterations=cfg.solver_iterations,
                                      deterministicOverlappingPairs=1)
@@ -156,6 +168,11 @@ class World:
         self._t_cmd = 0.0
         self._belt_speed = 0.0
         self._belt_pos = 0.0
+        # belt frame: pybullet x = gantry x - self._shift (the belt travel
+        # since the frame was last moved), see ``_substep``
+        self._shift = 0.0
+        self._slab_shift = 0.0
+        self._frame_v = 0.0
         self.estop = False
         self.chute_count = 0
         self.plc_watchdog_s: float | None = None
@@ -231,21 +248,32 @@ class World:
         pb.setCollisionFilterPair(self._fingers[0], self._fingers[1], -1, -1, 0)
 
     def _gripper_frame(self) -> tuple[np.ndarray, float]:
+        """The gripper's centre (3,) in pybullet coordinates, and its yaw."""
         pos = self.gantry.position
-        return np.array([pos["x"], pos["y"], pos["z"]]), pos["yaw"]
+        return np.array([pos["x"] - self._shift, pos["y"], pos["z"]]), pos["yaw"]
+
+    def _to_pb(self, pos) -> tuple[float, float, float]:
+        """Gantry-frame point -> pybullet coordinates (the belt frame)."""
+        return (float(pos[0]) - self._shift, float(pos[1]), float(pos[2]))
+
+    def _from_pb(self, pos) -> tuple[float, float, float]:
+        """pybullet coordinates -> gantry-frame point."""
+        return (float(pos[0]) + self._shift, float(pos[1]), float(pos[2]))
 
     def _finger_pose(self, s: float, w: float) -> tuple[tuple, tuple]:
         """Pose of finger ``s`` (-1 or +1) at opening ``w``: tip inner edge at
         s*w/2 along the closing direction, lifted on the arc by ``lift(w)``.
         Parallelogram fingers: the pads stay vertical while the tips swing."""
         geo = self.config.gripper.geometry
-        c, yaw = self._gripper_frame()
-        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-        tip = c + d * s * (0.5 * w + 0.5 * geo.finger_thickness)
-        tip[2] += float(geo.lift(w))
-        centre = tip + np.array([0.0, 0.0, 0.5 * geo.finger_length])
-        orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
-        return tuple(float(v) for v in centre), orn
+        g = self.gantry.position
+        yaw = g["yaw"]
+        off = s * (0.5 * w + 0.5 * geo.finger_thickness)
+        L = geo.finger_length
+        wc = min(max(w, 0.0), geo.max_opening)
+        lift = L - math.sqrt(L * L - 0.25 * wc * wc)          # FingerGeometry.lift
+        centre = (g["x"] - self._shift + math.cos(yaw) * off, g["y"] + math.sin(yaw) * off,
+                  g["z"] + lift + 0.5 * L)
+        return centre, (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
 
     def _keep_finger_on_guide(self, s: float, body: int, pos: tuple, orn: tuple) -> None:
         """A real finger moves only along its closing direction, up to the
@@ -258,20 +286,20 @@ class World:
         counted in ``finger_resets``."""
         pb = self._pb
         geo = self.config.gripper.geometry
-        cur, cur_orn = pb.getBasePositionAndOrientation(body)
-        g = self.gantry.position
-        dx, dy = math.cos(g["yaw"]), math.sin(g["yaw"])
+        cur, cur_orn = self._pose_of(body)
+        c, yaw = self._gripper_frame()
+        dx, dy = math.cos(yaw), math.sin(yaw)
         ex, ey, ez = cur[0] - pos[0], cur[1] - pos[1], cur[2] - pos[2]
         along = ex * dx + ey * dy
         off2 = (ex - along * dx) ** 2 + (ey - along * dy) ** 2 + ez * ez
         # the finger's tip along d as a half opening (m)
-        half = s * ((cur[0] - g["x"]) * dx + (cur[1] - g["y"]) * dy) - 0.5 * geo.finger_thickness
+        half = s * ((cur[0] - c[0]) * dx + (cur[1] - c[1]) * dy) - 0.5 * geo.finger_thickness
         dot = abs(sum(a * b for a, b in zip(cur_orn, orn, strict=True)))
         on_guide = off2 < 0.12 ** 2 and dot > _COS_HALF_25DEG
         if on_guide and -0.08 <= half <= 0.5 * geo.max_opening + 0.08:
             return
         pb.resetBasePositionAndOrientation(body, pos, orn)
-        pb.resetBaseVelocity(body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        pb.resetBaseVelocity(body, (-self._frame_v, 0.0, 0.0), (0.0, 0.0, 0.0))
         self.finger_resets += 1
 
     def grip_force(self, w: float) -> float:
@@ -300,7 +328,9 @@ class World:
         self.camera_intrinsics = Intrinsics(cc.width, cc.height, fy, fy,
                                             0.5 * cc.width, 0.5 * cc.height - 1.0)
         self._near, self._far = 0.3 * cc.min_range, cc.max_range * 1.2
-        self._view = self._pb.computeViewMatrix(tuple(eye), tuple(tgt), tuple(-down))
+        self._eye, self._tgt, self._up = tuple(eye), tuple(tgt), tuple(-down)
+        self._view = self._pb.computeViewMatrix(self._eye, self._tgt, self._up)
+        self._view_shift = 0.0
         self._proj = self._pb.computeProjectionMatrixFOV(cc.fov_v_deg, cc.width / cc.height,
                                                          self._near, self._far)
 
@@ -363,7 +393,7 @@ class World:
                     top = max(top, bz1)
             z = top + 0.5 * max(spec.extent) + 0.01
             orn = random_orientation(rng, flat=spec.kind in ("sheet", "wood", "metal"))
-            body = self._create_body(spec, (float(xy[0]), float(xy[1]), z), orn)
+            body = self._create_body(spec, self._to_pb((xy[0], xy[1], z)), orn)
             self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
             boxes.append((float(xy[0]), float(xy[1]), r, z - r, z + r))
 
@@ -392,7 +422,7 @@ class World:
         """Place one object (for tests and experiments); returns its id."""
         with self.lock:
             orn = self._pb.getQuaternionFromEuler((0.0, 0.0, yaw))
-            body = self._create_body(spec, tuple(float(v) for v in pos), orn)
+            body = self._create_body(spec, self._to_pb(pos), orn)
             self._objs[body] = _Obj(body, spec, self._pb.getDynamicsInfo(body, -1)[2])
             return body
 
@@ -425,13 +455,14 @@ class World:
         o.returned += 1
 
     def _unpark(self, o: _Obj, pos: tuple[float, float, float], where: str) -> None:
-        """Put a parked object back into the world at ``pos`` (random
-        orientation, at rest, awake)."""
+        """Put a parked object back into the world at ``pos`` (gantry frame;
+        random orientation, at rest, awake)."""
         orn = random_orientation(self._rng_drop, flat=o.spec.kind in ("sheet", "wood", "metal"))
         pb = self._pb
         pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
-        pb.resetBasePositionAndOrientation(o.body, pos, orn)
-        pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
+        pb.resetBasePositionAndOrientation(o.body, self._to_pb(pos), orn)
+        # at rest in the gantry frame: in the belt frame it moves against the belt
+        pb.resetBaseVelocity(o.body, (-self._frame_v, 0, 0), (0, 0, 0))
         # a parked body sleeps; giving it its mass back does not wake it, and
         # a sleeping body would hang in the air forever
         pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
@@ -490,6 +521,8 @@ class World:
         cfg = self.config
         h = cfg.physics_dt
         pb = self._pb
+        if self._shift > _REBASE:
+            self._rebase()
         if self.estop:
             self.gantry.halt()
             self._belt_speed = 0.0
@@ -513,7 +546,7 @@ class World:
         w_drive = self._w_cmd if self._grasp is None else max(self._w_cmd, self._grasp.width)
         for s, cid, body in zip((-1.0, 1.0), self._finger_cids, self._fingers, strict=True):
             pos, orn = self._finger_pose(s, w_drive)
-            pb.changeConstraint(cid, pos, orn, maxForce=f_grip)
+            self._move_constraint(cid, pos, orn, maxForce=f_grip)
             self._keep_finger_on_guide(s, body, pos, orn)
         self._drive_belt()
         if self._grasp is not None:
@@ -523,11 +556,16 @@ class World:
         pb.stepSimulation()
         self._steps += 1
         self._belt_pos += self._belt_speed * h
+        if self.config.belt_frame:
+            self._shift += self._belt_speed * h
         self._grasp_logic()
         if self._steps % 4 == 0:
             self._bookkeeping()
 
     def _drive_belt(self) -> None:
+        if self.config.belt_frame:
+            self._drive_belt_frame()
+            return
         pb = self._pb
         v = self._belt_speed
         if v > 0 and not self._belt_dynamic:
@@ -547,6 +585,50 @@ class World:
                 pb.changeDynamics(self._belt, -1,
                                   activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING)
                 self._belt_dynamic = False
+
+    def _rebase(self) -> None:
+        """Move the belt frame back onto the gantry frame: every body in the
+        cell (not the parked ones) moves by the travel so far, velocities
+        kept, so nothing moves relative to anything else; pybullet's
+        coordinates (and the renderer's floats) stay small in long runs."""
+        pb, dx = self._pb, self._shift
+        bodies = [o for o in self._objs.values() if o.where not in _PARKED]
+        for o in bodies:
+            pos, orn = self._pose_of(o.body)
+            pb.resetBasePositionAndOrientation(o.body, (pos[0] + dx, pos[1], pos[2]), orn)
+            if o.frozen:
+                fx, fy, fz = o.frozen_at
+                o.frozen_at = (fx + dx, fy, fz)
+        for body in self._fingers:
+            pos, orn = self._pose_of(body)
+            pb.resetBasePositionAndOrientation(body, (pos[0] + dx, pos[1], pos[2]), orn)
+        self._shift = 0.0
+        if self._calib_sphere is not None:
+            self._place_calibration_sphere()
+
+    def _drive_belt_frame(self) -> None:
+        """The belt frame: pybullet's coordinates travel with the belt, so the
+        belt surface and everything resting on it stand still (and sleep, and
+        freeze) while the belt runs; what stands in the gantry frame (the
+        fingers, the camera, the belt's ends) moves against it. The slab, a
+        static box, is moved back along its own length each sub-step, so its
+        ends stay where the belt's ends are. On a change of belt speed, bodies
+        touching nothing (in flight) keep their velocity in the gantry frame."""
+        pb = self._pb
+        v = self._belt_speed
+        if v != self._frame_v:
+            dv = v - self._frame_v
+            for o in self._objs.values():
+                if o.where in _PARKED or o.where == "held" or o.frozen:
+                    continue
+                if not pb.getContactPoints(bodyA=o.body):
+                    lin, ang = pb.getBaseVelocity(o.body)
+                    pb.resetBaseVelocity(o.body, (lin[0] - dv, lin[1], lin[2]), ang)
+            self._frame_v = v
+        if self._shift != self._slab_shift:
+            pb.resetBasePositionAndOrientation(self._belt, self._to_pb(self._belt_home),
+                                               (0, 0, 0, 1))
+            self._slab_shift = self._shift
 
     # ------------------------------------------------------------------ gripper
     def _gripper_pose_world(self):
@@ -594,7 +676,7 @@ class World:
             if self._calib_sphere is None:
                 return None
             c, _ = self._gripper_frame()
-            centre = (float(c[0]), float(c[1]), float(c[2] - self._calib_sphere[2]))
+            centre = self._from_pb((c[0], c[1], c[2] - self._calib_sphere[2]))
             return centre, self._calib_sphere[1]
 
     def _place_calibration_sphere(self) -> None:
@@ -604,16 +686,17 @@ class World:
             body, (float(c[0]), float(c[1]), float(c[2] - offset)), (0.0, 0.0, 0.0, 1.0))
 
     def _opening_true(self) -> float:
-        pb = self._pb
         geo = self.config.gripper.geometry
-        _, yaw = self._gripper_frame()
-        d = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        yaw = self.gantry.position["yaw"]
+        h = 0.5 * geo.finger_length
         tips = []
         for body in self._fingers:
-            pos, orn = pb.getBasePositionAndOrientation(body)
-            R = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            tips.append(np.array(pos) - 0.5 * geo.finger_length * R[:, 2])
-        return max(0.0, float(np.dot(tips[1] - tips[0], d)) - geo.finger_thickness)
+            (px, py, _), (qx, qy, qz, qw) = self._pose_of(body)
+            # tip = centre - h * (the body's z axis), z axis from the quaternion
+            tips.append((px - h * 2.0 * (qx * qz + qw * qy), py - h * 2.0 * (qy * qz - qw * qx)))
+        along = ((tips[1][0] - tips[0][0]) * math.cos(yaw)
+                 + (tips[1][1] - tips[0][1]) * math.sin(yaw))
+        return max(0.0, along - geo.finger_thickness)
 
     def gripper_opening(self) -> float:
         """The opening sensor: tip-to-tip opening (m) with Gaussian noise."""
@@ -750,7 +833,7 @@ class World:
     def _bookkeeping(self) -> None:
         b, ch = self.config.belt, self.config.chute
         pb = self._pb
-        tip, _ = self._gripper_frame()
+        tip = tuple(float(v) for v in self._gripper_frame()[0])
         for o in self._objs.values():
             if o.where in _PARKED:
                 # the merry-go-round is part of the line: it delivers only
@@ -762,9 +845,20 @@ class World:
                 continue
             if o.where == "held":
                 continue
-            x, y, z = pb.getBasePositionAndOrientation(o.body)[0]
-            if self.config.freeze_distance > 0:
-                self._freeze_lever(o, np.array([x, y, z]), tip)
+            # a frozen body is static: it stays where it froze
+            xp, y, z = o.frozen_at if o.frozen else self._pose_of(o.body)[0]
+            x = xp + self._shift
+            at_end = (self._belt_speed > 0 and self.config.belt_frame
+                      and not b.x_start + _END_ZONE < x < b.x_end - _END_ZONE)
+            if at_end:
+                # near an end of the running belt the slab moves under a body
+                # in the belt frame: it must not sleep there (it would hang
+                # in the air)
+                if o.frozen:
+                    self._thaw(o)
+                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+            elif self.config.freeze_distance > 0:
+                self._freeze_lever(o, (xp, y, z), tip)
             if z < -0.06:
                 if ch.x[0] <= x <= ch.x[1] and ch.y[0] <= y <= ch.y[1]:
                     self._park(o, "in_chute")
@@ -779,39 +873,49 @@ class World:
             else:
                 o.where = "working"
 
-    def _freeze_lever(self, o: _Obj, pos: np.ndarray, tip: np.ndarray) -> None:
-        """Speed lever: while the belt stands, an object at rest farther than
-        ``freeze_distance`` from the gripper tip is made static; it thaws when
-        the gripper comes within 0.75 of that distance or the belt runs."""
+    def _freeze_lever(self, o: _Obj, pos: tuple, tip: tuple) -> None:
+        """Speed lever: an object at rest (in the belt frame) farther than
+        ``freeze_distance`` from the gripper tip (``pos``, ``tip`` in pybullet
+        coordinates) is made static; it thaws when the gripper comes within
+        0.75 of that distance. Without ``belt_frame`` a running belt thaws
+        every object (they ride on the slab by friction)."""
         pb = self._pb
-        d = float(np.linalg.norm(pos - tip))
+        d = math.dist(pos, tip)
         lim = self.config.freeze_distance
+        moving = self._belt_speed > 0 and not self.config.belt_frame
         if o.frozen:
-            if self._belt_speed > 0 or d < 0.75 * lim:
-                pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
-                pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
-                o.frozen = False
+            if moving or d < 0.75 * lim:
+                self._thaw(o)
             return
-        if self._belt_speed > 0 or d < lim:
+        if moving or d < lim:
             return
-        v, w = pb.getBaseVelocity(o.body)
+        v, w = self._vel_of(o.body)
         if sum(c * c for c in v) < 4e-4 and sum(c * c for c in w) < 0.05:
             pb.resetBaseVelocity(o.body, (0, 0, 0), (0, 0, 0))
             pb.changeDynamics(o.body, -1, mass=0.0)
             o.frozen = True
+            o.frozen_at = pos
+
+    def _thaw(self, o: _Obj) -> None:
+        pb = self._pb
+        pb.changeDynamics(o.body, -1, mass=o.spec.mass, localInertiaDiagonal=o.inertia)
+        pb.changeDynamics(o.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP)
+        o.frozen = False
 
     def _thaw_all(self) -> None:
         for o in self._objs.values():
             if o.frozen:
-                self._pb.changeDynamics(o.body, -1, mass=o.spec.mass,
-                                        localInertiaDiagonal=o.inertia)
-                o.frozen = False
+                self._thaw(o)
 
     # ------------------------------------------------------------------ camera
     def render_depth(self) -> tuple[np.ndarray, float]:
         """Render the depth camera: ((H, W) float32 metres, 0 = invalid; t)."""
         with self.lock:
             cc = self.config.camera
+            if self._view_shift != self._shift:     # the camera stands in the gantry frame
+                self._view = self._pb.computeViewMatrix(self._to_pb(self._eye),
+                                                        self._to_pb(self._tgt), self._up)
+                self._view_shift = self._shift
             _, _, _, zbuf, _ = self._pb.getCameraImage(
                 cc.width, cc.height, self._view, self._proj, renderer=p.ER_TINY_RENDERER,
                 flags=p.ER_NO_SEGMENTATION_MASK)
@@ -821,30 +925,48 @@ class World:
         n, f = self._near, self._far
         z = f * n / (f - (f - n) * zb)
         valid = (zb < 1.0 - 1e-7) & (z >= cc.min_range) & (z <= cc.max_range)
-        # grazing angles: surface normal from back-projected neighbours vs. the ray
-        K = self.camera_intrinsics
-        u = (np.arange(cc.width) - K.cx) / K.fx
-        v = (np.arange(cc.height) - K.cy) / K.fy
-        X = z * u[None, :]
-        Y = z * v[:, None]
-        P = np.stack([X, Y, z], axis=-1)
-        du = np.zeros_like(P)
-        dv = np.zeros_like(P)
-        # one-sided differences toward the neighbour of closer depth, so that
-        # depth edges (an object in front of the belt) are not taken as surfaces
-        fu, bu = P[:, 2:] - P[:, 1:-1], P[:, 1:-1] - P[:, :-2]
-        du[:, 1:-1] = np.where((np.abs(fu[..., 2]) < np.abs(bu[..., 2]))[..., None], fu, bu)
-        fv, bv = P[2:] - P[1:-1], P[1:-1] - P[:-2]
-        dv[1:-1] = np.where((np.abs(fv[..., 2]) < np.abs(bv[..., 2]))[..., None], fv, bv)
-        nrm = np.cross(du, dv)
-        norms = np.linalg.norm(nrm, axis=-1) * np.linalg.norm(P, axis=-1) + 1e-12
-        cosang = np.abs((nrm * P).sum(-1)) / norms
-        valid &= ~(cosang < math.cos(math.radians(cc.grazing_deg)))
+        valid &= ~self._grazing(z, math.cos(math.radians(cc.grazing_deg)))
         valid &= rng.random(z.shape) >= cc.dropout
         noisy = z + rng.normal(size=z.shape) * (cc.noise_k * z * z)
         noisy = np.round(noisy / cc.quantum) * cc.quantum
         out = np.where(valid, noisy, 0.0).astype(np.float32)
         return out, t
+
+    def _grazing(self, z: np.ndarray, cos_max: float) -> np.ndarray:
+        """(H, W) bool: pixels whose surface normal (from back-projected
+        neighbours) is more than acos(cos_max) from the ray, and the border
+        (no normal there). Per component, on the interior only: the stacked
+        (H, W, 3) arrays with np.cross took two thirds of a capture."""
+        K = self.camera_intrinsics
+        h, w = z.shape
+        u = (np.arange(w) - K.cx) / K.fx
+        v = (np.arange(h) - K.cy) / K.fy
+        X, Y = z * u[None, :], z * v[:, None]
+        c = (slice(1, -1), slice(1, -1))
+
+        def diff(a, axis, fwd):
+            # one-sided difference along axis (1: u, 0: v) on the interior
+            if axis == 1:
+                return a[1:-1, 2:] - a[1:-1, 1:-1] if fwd else a[1:-1, 1:-1] - a[1:-1, :-2]
+            return a[2:, 1:-1] - a[1:-1, 1:-1] if fwd else a[1:-1, 1:-1] - a[:-2, 1:-1]
+
+        d = []
+        for axis in (1, 0):
+            # toward the neighbour of closer depth, so that depth edges (an
+            # object in front of the belt) are not taken as surfaces
+            fz, bz = diff(z, axis, True), diff(z, axis, False)
+            m = np.abs(fz) < np.abs(bz)
+            d.append([np.where(m, diff(X, axis, True), diff(X, axis, False)),
+                      np.where(m, diff(Y, axis, True), diff(Y, axis, False)),
+                      np.where(m, fz, bz)])
+        (a0, a1, a2), (b0, b1, b2) = d
+        n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        P0, P1, P2 = X[c], Y[c], z[c]
+        norms = (np.sqrt(n0 * n0 + n1 * n1 + n2 * n2) * np.sqrt(P0 * P0 + P1 * P1 + P2 * P2)
+                 + 1e-12)
+        out = np.ones(z.shape, dtype=bool)
+        out[c] = np.abs(n0 * P0 + n1 * P1 + n2 * P2) / norms < cos_max
+        return out
 
     # ------------------------------------------------------------------ truth
     def ground_truth(self) -> dict[int, dict]:
@@ -861,16 +983,20 @@ class World:
             return None if self._grasp is None else self._grasp.body
 
     def object_pose(self, body: int) -> tuple[tuple, tuple]:
-        """Ground-truth pose (position of the centre of mass, quaternion xyzw)."""
+        """Ground-truth pose (position of the centre of mass in the gantry
+        frame, quaternion xyzw)."""
         with self.lock:
-            return self._pb.getBasePositionAndOrientation(body)
+            pos, orn = self._pb.getBasePositionAndOrientation(body)
+            return self._from_pb(pos), orn
 
     def object_ids(self) -> list[int]:
         return list(self._objs)
 
     def object_aabb(self, body: int) -> tuple[tuple, tuple]:
+        """Axis-aligned bounding box (lo (3,), hi (3,)) in the gantry frame, m."""
         with self.lock:
-            return self._pb.getAABB(body)
+            lo, hi = self._pb.getAABB(body)
+            return self._from_pb(lo), self._from_pb(hi)
 
     def object_spec(self, body: int) -> WasteSpec:
         return self._objs[body].spec

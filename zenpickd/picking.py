@@ -401,6 +401,7 @@ class Picker:
             or (releasing and self._release_width == open_w and to_go + 0.1 <= t_zone))
         if not fingers_open:
             approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, False)
+        # where the gantry would get each target: out of travel is no attempt
         reach = getattr(self.gantry, "reachable", None)
         if reach is not None and not all(reach(w.pose) for w in approach + descend):
             return PickResult("nothing", "out_of_reach", handle=h, score=score, phases=phases,
@@ -461,8 +462,8 @@ class Picker:
         travel = (await self.plc.belt_position()) - enc0
         arrivals = [0.0] * len(fixed)
         for _ in range(3):                  # predict where each target is when we get there
-            wps = [Waypoint(self._clamp(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
-                                                    if tracked else 0.0), p.y, p.z, p.yaw)), b)
+            wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
+                                        if tracked else 0.0), p.y, p.z, p.yaw), b)
                    for k, (p, b, tracked) in enumerate(fixed)]
             path = plan_path(here, wps, self.limits)
             arrivals = list(path.arrivals)

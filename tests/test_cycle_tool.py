@@ -41,9 +41,17 @@ def test_summary_counts_the_whole_run_and_medians_only_successes():
     assert s["picks_per_hour"] == round(3600 * 2 / 6.6)
 
 
-@pytest.mark.parametrize("argv", [["--arms", "fast"], ["--arms", ""], ["--attempts", "2"]])
+@pytest.mark.parametrize("argv", [["--arms", "fast"], ["--arms", ""], ["--attempts", "2"],
+                                  ["--config", str(ct.ex.ROOT / "config" / "sim-wire.toml")]])
 def test_runs_that_cannot_mean_what_they_report_are_refused(tmp_path, argv):
     with pytest.raises(SystemExit) as e:
         ct.main([*argv, "--out", str(tmp_path)])
     assert e.value.code == 2
     assert not any(tmp_path.iterdir())          # refused before anything ran
+
+
+def test_only_an_all_sim_cell_runs_on_a_simulated_clock():
+    root = ct.ex.ROOT / "config"
+    assert ct.lockstep(root / "sim.toml")
+    assert not ct.lockstep(root / "sim-wire.toml")
+    assert not ct.lockstep(root / "sim-wire-grbl.toml")

@@ -22,6 +22,11 @@ JSON line.
 
     nice python tools/cycle_time.py --attempts 200 --out out/cycle
     python tools/cycle_time.py --quick --out /tmp/cycle
+    python tools/cycle_time.py --config config/sim-wire.toml --arms charged --out out/wire
+
+With ``--config`` of a cell whose devices are wire drivers against emulators
+(sim-wire), the world runs in wall time: computing is charged by itself, so
+only ``charged`` and ``rest`` mean anything there (``free`` is refused).
 """
 
 from __future__ import annotations
@@ -85,6 +90,13 @@ def summary(obs: Phases) -> dict:
     }
 
 
+def lockstep(config: Path) -> bool:
+    """True if every device of ``config`` is a sim backend (the world moves on a
+    simulated clock)."""
+    cfg = ex.cfgmod.load(config, {})
+    return all(d.backend == "sim" for d in (cfg.camera, cfg.gantry, cfg.gripper, cfg.plc))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--attempts", type=int, default=200)
@@ -93,11 +105,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="a directory for the runs' state")
     ap.add_argument("--quick", action="store_true", help="25 objects, 12 attempts")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--config", type=Path, default=ex.SIM,
+                    help="the cell's config (default config/sim.toml)")
     args = ap.parse_args(argv)
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     unknown = [a for a in arms if a not in ARMS]
     if unknown or not arms:
         ap.error(f"--arms: unknown {unknown}; choose from {list(ARMS)}")
+    if "free" in arms and not lockstep(args.config):
+        ap.error(f"--arms free: {args.config} runs its world in wall time; computing cannot "
+                 "be free there")
     attempts = 12 if args.quick else args.attempts
     if attempts < 5:
         ap.error("--attempts must be >= 5 for a median to mean anything")
@@ -114,7 +131,7 @@ def main(argv=None) -> int:
     if state.exists():
         shutil.rmtree(state)
     ex.run(state, ex.overrides(state, args.seed, ex.cfgmod.merge(
-        {"cell": {"max_picks": 1, "mode": "continuous"}}, extra)), [])
+        {"cell": {"max_picks": 1, "mode": "continuous"}}, extra)), [], config=args.config)
     if not (state / "calibration.json").exists():
         print(f"the daemon did not calibrate (see {state})")
         return 1
@@ -130,7 +147,7 @@ def main(argv=None) -> int:
             ARMS[arm]))
         obs = Phases()
         w0 = time.perf_counter()
-        sup = ex.run(state, ov, [obs], calibration=calib)
+        sup = ex.run(state, ov, [obs], calibration=calib, config=args.config)
         s = summary(obs)
         s["wall_s"] = round(time.perf_counter() - w0, 1)
         s["fault"] = sup.fault

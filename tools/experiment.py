@@ -97,8 +97,9 @@ def overrides(state: Path, seed: int, extra: dict) -> dict:
 
 
 def run(state: Path, ov: dict, observers, *, on_ready=None, calibration: Path | None = None,
-        warm_db: Path | None = None, log_file: Path | None = None):
-    """Run the daemon until it exits by itself; returns the Supervisor."""
+        warm_db: Path | None = None, log_file: Path | None = None, config: Path = SIM):
+    """Run the daemon (``config``, default the sim's) until it exits by itself;
+    returns the Supervisor."""
     from zenpickd.supervisor import Supervisor
 
     state.mkdir(parents=True, exist_ok=True)
@@ -106,7 +107,7 @@ def run(state: Path, ov: dict, observers, *, on_ready=None, calibration: Path | 
         shutil.copy(calibration, state / "calibration.json")
     if warm_db is not None:
         shutil.copy(warm_db, state / "attempts.sqlite")
-    cfg = cfgmod.load(SIM, ov)
+    cfg = cfgmod.load(config, ov)
     fh = open(log_file or state / "zenpickd.log", "a", buffering=1)  # noqa: SIM115
     logs.configure(cfg.log_level, json=True, stream=fh)
     sup = Supervisor(cfg)

@@ -212,3 +212,58 @@ def test_a_queued_path_passes_its_waypoints_and_a_stop_empties_it(backend):
                 await g.queue([Pose(0.5, 0.5, 0.3)])
 
     run(main())
+
+
+async def _idle(g, secs: float) -> None:
+    """Let ``secs`` pass for the gantry: wall time, or the sim world stepped (in
+    the lockstep sim nothing moves unless something steps it)."""
+    world = getattr(g, "world", None)
+    if world is not None:
+        from drivers.sim.lockstep import advance
+
+        await advance(world, secs)
+    else:
+        await asyncio.sleep(secs)
+
+
+def test_a_halt_just_after_queueing_ends_the_path_before_it_moves(backend):
+    """A halt between the queue call and the path's first send (the job's end
+    halting at once) is seen: the path sends nothing and its waits raise."""
+    async def main():
+        async with backend() as (g, _sent):
+            await g.home(timeout=30)
+            start = await g.move_to(Pose(0.3, 0.3, 0.4), timeout=10)
+            m = await g.queue([Pose(1.2, 0.8, 0.4), Pose(0.3, 0.8, 0.4)], speed=0.5,
+                              timeout=10)
+            await g.halt()
+            with pytest.raises(DeviceError):
+                await m.wait()
+            await _idle(g, 1.0)
+            p = await g.pose()
+            assert abs(p.x - start.x) + abs(p.y - start.y) < 0.05, p
+            assert not g.latch.latched           # a halt, not a stop: it moves again
+            assert (await g.move_to(Pose(0.4, 0.3, 0.4), timeout=10)).x == pytest.approx(
+                0.4, abs=2e-4)
+
+    run(main())
+
+
+def test_cancelling_a_queued_path_halts_the_gantry(backend):
+    async def main():
+        async with backend() as (g, _sent):
+            await g.home(timeout=30)
+            start = await g.move_to(Pose(0.3, 0.3, 0.4), timeout=10)
+            m = await g.queue([Pose(1.3, 0.1, 0.4), Pose(0.2, 0.9, 0.4)], speed=0.05,
+                              timeout=60)
+            await _moving(g, start)
+            m.cancel()
+            await _idle(g, 0.5)                  # the halt and its deceleration
+            p1 = await g.pose()
+            await _idle(g, 1.0)
+            p2 = await g.pose()
+            assert p2.as_tuple() == pytest.approx(p1.as_tuple(), abs=1e-3), (p1, p2)
+            assert abs(p2.x - 1.3) > 0.3         # the path did not go on
+            with pytest.raises(IndexError):
+                await m.wait(5)
+
+    run(main())

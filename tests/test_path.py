@@ -83,3 +83,19 @@ def test_bad_blends_and_speeds_are_refused():
         Waypoint(Pose(0, 0, 0), math.nan)
     with pytest.raises(ValueError, match="speed scale"):
         plan_path(Pose(0, 0, 0), [Pose(1, 0, 0)], LIM, speed=0)
+
+
+def test_a_move_commanded_during_a_path_replaces_it():
+    from drivers.gantry.base import MotionLimits, Pose
+    from drivers.gantry.path import plan_path
+    from drivers.sim.kinematics import GantryModel
+
+    g = GantryModel()
+    g.command_plan(plan_path(Pose(0, 0, 0, 0), [Pose(1.0, 0.0, 0.0, 0.0)], MotionLimits()))
+    g.step(0.3)
+    x = g.position["x"]
+    g.command({"y": 0.2})                # a move from here: the path is gone
+    for _ in range(200):
+        g.step(0.01)
+    assert g.position["x"] == x and g.position["y"] == 0.2
+    assert g.axis_velocity("x") == 0.0 and not g.moving

@@ -27,6 +27,8 @@ def test_the_sim_clock_charges_computing_and_a_fixed_latency_overrides_it():
     asyncio.run(fixed.charge(0.2))
     assert w.t - t0 == pytest.approx(0.2, abs=w.config.physics_dt)
     assert fixed.charged == pytest.approx(0.2)
+    # 0 only when asked: the old free count, to compare the two
+    assert SimClock(w, compute_latency=0.0).compute_time(0.5) == 0.0
     with pytest.raises(ValueError):
         SimClock(w, compute_latency=-1)
 

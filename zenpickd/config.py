@@ -143,7 +143,7 @@ class SimConfig(_Strict):
     """Extra WorldConfig fields, forwarded by name."""
     compute_latency: float | None = Field(default=None, ge=0.0)
     """Charged on the sim clock for each capture and plan (s); None: the measured
-    wall time (the honest clock: computing is never free)."""
+    wall time (the honest clock); 0: free, the old count, only for comparison."""
     camera_fps: float = Field(default=30.0, ge=0.0)
     """The sim camera's frame rate: a capture waits for the next frame (0: none)."""
 

@@ -334,9 +334,13 @@ class Picker:
         task, self._prefetch = self._prefetch, None
         if task is None:
             return None
+        if task.cancelled():                # dropped (a pause, a stop): plan afresh
+            return None
         try:
             dec = await task
         except asyncio.CancelledError:
+            if task.cancelled() and not asyncio.current_task().cancelling():
+                return None                 # the decision was dropped, not this pick
             raise
         except Exception as err:            # a device error surfaces in the fresh capture
             log.warning("prefetch_failed", error=str(err))
@@ -409,8 +413,19 @@ class Picker:
         if fingers_open:
             # one path: the descent flows out of the approach (the fingers are open)
             motion = await self.gantry.queue(approach + descend, timeout=s.phase_timeout)
-            await self._timed(Phase.APPROACH, motion.wait(len(approach) - 1), phases)
-            await self._timed(Phase.DESCEND, motion.wait(), phases)
+
+            async def down() -> None:
+                await motion.wait()
+                # the release opening the fingers must be done, its errors seen, before
+                # the close: one command to the gripper at a time
+                await self.settle_release()
+
+            try:
+                await self._timed(Phase.APPROACH, motion.wait(len(approach) - 1), phases)
+                await self._timed(Phase.DESCEND, down(), phases)
+            except BaseException:
+                motion.cancel()             # halted, not left running
+                raise
         else:
             async def go() -> None:
                 m = await self.gantry.queue(approach, timeout=s.phase_timeout)
@@ -418,8 +433,11 @@ class Picker:
                     async with asyncio.TaskGroup() as tg:   # the fingers open on the way
                         tg.create_task(m.wait())
                         tg.create_task(self._open(open_w))
-                except ExceptionGroup as eg:
-                    raise _first_error(eg) from None
+                except BaseException as err:
+                    m.cancel()              # halted, not left running
+                    if isinstance(err, ExceptionGroup):
+                        raise _first_error(err) from None
+                    raise
 
             await self._timed(Phase.APPROACH, go(), phases)
             await self._timed(Phase.DESCEND, self._track(h["x"], h["y"], z_grip, yaw, enc0),
@@ -530,9 +548,9 @@ class Picker:
             w = await self._timed(Phase.VERIFY, self.gripper.opening(), phases)
             in_lift = min(lowest[0], w) < s.slip_opening
             await self._timed(Phase.THROW, self._watch(motion, 1, lowest), phases)
-        finally:
-            if not motion.done():           # an error above: do not leave it running
-                motion.cancel()
+        except BaseException:
+            motion.cancel()                 # an error above: halted, not left running
+            raise
         lowest[0] = min(lowest[0], await self.gripper.opening())
         self._release(closed)
         await self.clock.sleep(s.release_dwell)

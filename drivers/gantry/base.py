@@ -104,6 +104,9 @@ class Motion:
         self.targets, self.arrivals = tuple(targets), tuple(arrivals)
         self.reached: list[Pose] = []
         self.task: asyncio.Future | None = None
+        self.halt = None
+        """The gantry's ``halt`` (set by ``Gantry.queue``): what ``cancel`` stops it with."""
+        self._halting: asyncio.Future | None = None
         self._changed = asyncio.Event()
 
     def start(self, coro) -> Motion:
@@ -128,6 +131,8 @@ class Motion:
     async def wait(self, index: int = -1) -> Pose:
         """Wait until waypoint ``index`` is reached (it may have been passed, blended)."""
         n = len(self.targets)
+        if not -n <= index < n:
+            raise IndexError(f"waypoint {index} of a path of {n}")
         i = index % n
         while len(self.reached) <= i:
             if self.task is None:
@@ -143,8 +148,16 @@ class Motion:
         return self.reached[i]
 
     def cancel(self) -> None:
-        if self.task is not None:
-            self.task.cancel()
+        """End the path: its task is cancelled and, if it was still running, the
+        gantry halted (without a latch), so nothing of it goes on moving."""
+        import asyncio
+
+        if self.task is None or self.task.done():
+            return
+        self.task.cancel()
+        if self.halt is not None and self._halting is None:
+            self._halting = asyncio.ensure_future(self.halt())
+            self._halting.add_done_callback(lambda t: t.cancelled() or t.exception())
 
 
 class Gantry(Latching, abc.ABC):
@@ -213,12 +226,18 @@ class Gantry(Latching, abc.ABC):
         a waypoint's ``blend`` m is its zone: it is passed, not stopped at) and return
         at once with its ``Motion``. The same checks as ``move_to`` run on every
         waypoint before anything is sent; ``timeout`` s bounds each waypoint beyond
-        its predicted arrival; ``stop()`` empties the queue (the waits raise)."""
+        its predicted arrival; ``stop()`` and ``halt()`` empty the queue (the waits
+        raise), also one that comes before the path has begun; ``Motion.cancel()``
+        halts the gantry if the path is still running."""
         from drivers.gantry.path import Waypoint
 
         self.latch.check("path")
+        stops = self.stop_count             # a stop or halt from here on ends the path
         if not (isinstance(speed, int | float) and 0.0 < speed <= 1.0):
             raise ValueError(f"{self.name}: speed scale must be in (0, 1], got {speed}")
+        if not (isinstance(timeout, int | float) and math.isfinite(timeout) and timeout > 0):
+            raise ValueError(f"{self.name}: path timeout must be a finite time > 0 s, "
+                             f"got {timeout}")
         wps = [w if isinstance(w, Waypoint) else Waypoint(w) for w in waypoints]
         if not wps:
             raise ValueError(f"{self.name}: a path needs at least one waypoint")
@@ -226,16 +245,19 @@ class Gantry(Latching, abc.ABC):
             self.check_target(w.pose)
         if not self.homed:
             raise DeviceRefused(self.name, "not homed: call home() first")
-        return await self._queue(wps, float(speed), timeout)
+        motion = await self._queue(wps, float(speed), float(timeout), stops)
+        motion.halt = self.halt
+        return motion
 
-    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
-        """Backends without blending: the waypoints one after the other, each a
-        checked ``_move_to`` (stopped at), in a task; arrivals predicted rest to rest."""
+    async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
+        """Send the checked path (see ``queue``); ``stops``: the ``stop_count`` when
+        it was queued (a stop or halt since then ends it, sending nothing more).
+        Backends without blending: the waypoints one after the other, each a
+        ``_move_to`` (stopped at), in a task; arrivals predicted rest to rest."""
         from drivers.gantry.path import plan_path
 
         here = await self.pose()
         plan = plan_path(here, [w.pose for w in waypoints], self.limits, speed)
-        stops = self.stop_count
         motion = Motion(tuple(w.pose for w in waypoints), plan.arrivals)
 
         async def run() -> None:

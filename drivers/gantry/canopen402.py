@@ -671,16 +671,17 @@ class Canopen402Gantry(Gantry):
             raise
         return self._pose()
 
-    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+    async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
         """Buffered set-points (``drivers.gantry.canopen402_path``); arrivals
         predicted by the host planner (``plan_path``) from the last pose."""
         from drivers.gantry.canopen402_path import run_path
         from drivers.gantry.path import plan_path
 
         await self._ready()
+        self._guard(stops, "path")
         plan = plan_path(self._pose(), waypoints, self.limits, speed)
         motion = Motion(tuple(w.pose for w in waypoints), plan.arrivals)
-        return motion.start(run_path(self, list(waypoints), speed, timeout, motion))
+        return motion.start(run_path(self, list(waypoints), speed, timeout, motion, stops))
 
     async def _halt(self) -> None:
         """Halt (controlword bit 8) every axis in operation; an axis not enabled is

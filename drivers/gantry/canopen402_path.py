@@ -1,6 +1,6 @@
 """Queued paths on CiA 402 drives: buffered set-points in profile position mode.
 
-``run_path(gantry, waypoints, speed, timeout, motion)`` streams the path to
+``run_path(gantry, waypoints, speed, timeout, motion, stops)`` streams the path to
 the drives of a ``Canopen402Gantry`` (docs/protocols/canopen-gantry.md,
 "Queued paths"). Per segment (waypoint k-1 -> k) every axis that moves
 gets a set-point whose profile velocity, acceleration, deceleration
@@ -65,11 +65,13 @@ def _segments(start: Pose, poses: list[Pose], scale: dict[str, float]
     return out
 
 
-async def run_path(g, waypoints, speed: float, timeout: float, motion: Motion) -> None:
-    """Run ``waypoints`` (``Waypoint``) on gantry ``g`` (see the module docstring)."""
+async def run_path(g, waypoints, speed: float, timeout: float, motion: Motion,
+                   stops: int) -> None:
+    """Run ``waypoints`` (``Waypoint``) on gantry ``g`` (see the module docstring);
+    ``stops``: the gantry's ``stop_count`` when the path was queued."""
     assert g._loop is not None
     loop = g._loop
-    stops = g.stop_count
+    g._guard(stops, "path")
     scale = {ax: a.cfg.scale for ax, a in g.axes.items()}
     start = g._pose()
     poses = [w.pose for w in waypoints]

@@ -681,7 +681,7 @@ class GrblGantry(Gantry):
         self._reached = (target, time.monotonic())
         return self._pose_of(target)
 
-    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+    async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
         """Stream the path with character counting: one ``G53 G1`` per waypoint at
         the scaled feed, a waypoint with ``blend`` 0 followed by a ``G4`` dwell (an
         exact stop: the controller empties its planner there), a final dwell
@@ -700,7 +700,8 @@ class GrblGantry(Gantry):
         naming the line and the code); ``stop()``/``halt()`` (feed hold, then a
         soft reset that flushes planner and RX buffer) end it with DeviceError."""
         self._ready()
-        stops = self.stop_count
+        if stops != self.stop_count:
+            raise DeviceError(self.name, f"path stopped before it began ({self.latch.reason})")
         here = self._machine_now()
         if here is None:
             raise DeviceLost(self.name, "no status report yet")

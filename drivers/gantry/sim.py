@@ -71,17 +71,18 @@ class SimGantry(Gantry):
             raise DeviceError(self.name, f"move to {pose}: stopped ({self.latch.reason})")
         return await self.pose()
 
-    async def _queue(self, waypoints, speed: float, timeout: float) -> Motion:
+    async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
         """The whole path planned blended (``drivers.gantry.path``) and run by the
         world's gantry model; each wait steps the world to its arrival."""
         self._check_ready()
+        if self.stop_count != stops:
+            raise DeviceError(self.name, f"path stopped before it began ({self.latch.reason})")
         w = self.world
         with w.lock:
             here = Pose(*(w.gantry.position[ax] for ax in AXES))
             plan = plan_path(here, waypoints, self.limits, speed)
             w.gantry.command_plan(plan)
             t_start = w.t
-        stops = self.stop_count
         motion = Motion(tuple(wp.pose for wp in waypoints), plan.arrivals)
 
         async def run() -> None:

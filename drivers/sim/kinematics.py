@@ -265,6 +265,7 @@ class GantryModel:
             p.plan(total)
         self._profiles, self._t = profiles, 0.0
         self._axis_moves = {}
+        self._plan = None               # a new move replaces a path in progress
         return total
 
     def command_plan(self, plan) -> float:

@@ -64,15 +64,16 @@ class SimClock:
 
     The world does not move while the daemon computes (a capture, a plan), so
     ``charge(dt)`` lets that time pass on the sim clock as it would on a cell:
-    the measured wall time, or ``compute_latency`` s when one is configured
-    (a machine-independent figure; never zero: 0 charges what was measured).
+    the measured wall time (``compute_latency`` None, the default), or
+    ``compute_latency`` s when one is configured (a machine-independent figure;
+    0 is the old free computing, only to compare the two counts).
     ``charged`` sums what was charged."""
 
     def __init__(self, world, compute_latency: float | None = None) -> None:
         self.world = world
         if compute_latency is not None and not compute_latency >= 0:
             raise ValueError(f"compute_latency must be >= 0 s, got {compute_latency}")
-        self.compute_latency = compute_latency or None
+        self.compute_latency = compute_latency
         self.charged = 0.0
 
     def now(self) -> float:

@@ -84,8 +84,10 @@ class PickSettings:
     """Capture and plan the next pick while carrying, once the gripper has left
     the camera's working area."""
     view: tuple[float, float, float, float] | None = None
-    """The working area the camera sees (x0, x1, y0, y1, m): the gripper outside
-    it, by ``view_margin``, is out of the next frame."""
+    """The working area the camera sees (x0, x1, y0, y1, m): the next frame is
+    taken once the gripper hides no part of it from the camera (the calibrated
+    camera's rays, ``zenpickd.perception.view``); without a calibrated camera,
+    once the gripper is ``view_margin`` m outside it."""
     view_margin: float = 0.12
     max_frame_age: float = 1.5
     """A prefetched plan whose frame is older than this (s) is planned again."""
@@ -511,6 +513,12 @@ class Picker:
         v, m = self.s.view, self.s.view_margin
         if v is None:
             return False
+        calib = getattr(self.planner, "calib", None)
+        centre = getattr(calib, "camera_centre", None)
+        if centre is not None:
+            from zenpickd.perception.view import hides_the_grid
+
+            return not hides_the_grid(centre(), v, (p.x, p.y, p.z))
         x0, x1, y0, y1 = v
         return p.x < x0 - m or p.x > x1 + m or p.y < y0 - m or p.y > y1 + m
 

@@ -73,21 +73,55 @@ def test_picks_charge_their_compute_and_prefetch_overlaps_it_with_the_carry(tmp_
     assert all(r.phases["charged"] < 0.3 - 1e-6 for r in pre)
 
 
-def test_a_prefetched_handle_near_the_last_grasp_is_planned_again(tmp_path):
+def _picks(tmp_path, n: int, picking: dict, before_start=None):
     async def main():
-        sup, _ = kinematic_supervisor(tmp_path, p_hold=1.0,
-                                          picking={"replan_radius": 5.0})  # always near
+        sup, _ = kinematic_supervisor(tmp_path, p_hold=1.0, picking=picking)
         run = await _up(sup)
+        if before_start is not None:
+            before_start(sup)
         results = []
         sup.observers.append(lambda s, r: results.append(r))
         await sup.rpc_start()
-        await _until(lambda: len(results) >= 4, "four picks")
+        await _until(lambda: len(results) >= n, f"{n} picks")
+        state = sup.state.label
         await sup.rpc_stop()
         sup.request_stop()
         await run
-        return results
+        return results, state
 
-    assert not any(r.prefetched for r in asyncio.run(main()))
+    return asyncio.run(main())
+
+
+@pytest.mark.parametrize("radius, replanned", [(5.0, True), (0.0, False)])
+def test_a_prefetched_handle_near_the_last_grasp_is_planned_again(tmp_path, radius, replanned):
+    results, _ = _picks(tmp_path, 5, {"replan_radius": radius})
+    pre = [r.prefetched for r in results[1:]]
+    assert not any(pre) if replanned else any(pre), pre
+
+
+def test_a_prefetched_frame_older_than_the_bound_is_planned_again(tmp_path):
+    results, _ = _picks(tmp_path, 5, {"max_frame_age": 1e-3})
+    assert not any(r.prefetched for r in results)
+
+
+def test_a_failed_background_capture_is_a_fresh_one_not_a_fault(tmp_path):
+    from drivers.errors import DeviceTimeout
+
+    def flaky(sup):
+        cam, real, calls = sup.devices.camera, sup.devices.camera.capture, [0]
+
+        async def capture(*a, **k):
+            calls[0] += 1
+            if calls[0] == 2:                # the first background capture
+                raise DeviceTimeout("camera", "no frame within 1 s (injected)")
+            return await real(*a, **k)
+
+        cam.capture = capture
+
+    results, state = _picks(tmp_path, 4, {}, flaky)
+    assert state == "picking"
+    assert not results[1].prefetched                 # planned afresh after the failure
+    assert all(r.attempted for r in results)
 
 
 def test_the_lift_flows_into_the_carry(tmp_path):

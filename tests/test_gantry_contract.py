@@ -267,3 +267,23 @@ def test_cancelling_a_queued_path_halts_the_gantry(backend):
                 await m.wait(5)
 
     run(main())
+
+
+def test_predict_gives_the_arrivals_queue_will_report(backend):
+    """Conveyor tracking shifts targets by the predicted arrivals before it queues
+    them: ``predict`` must give what the path call then reports."""
+    from drivers.gantry.path import Waypoint
+
+    async def main():
+        async with backend() as (g, _sent):
+            await g.home(timeout=30)
+            here = await g.move_to(Pose(0.3, 0.3, 0.4), timeout=10)
+            wps = [Waypoint(Pose(0.3, 0.3, 0.55), 0.05), Waypoint(Pose(1.0, 0.7, 0.55), 0.05),
+                   Pose(1.0, 0.7, 0.2)]
+            pred = g.predict(here, wps)
+            m = await g.queue(wps, timeout=10)
+            assert len(pred) == 3 and pred[-1] > 0.5
+            assert list(m.arrivals) == pytest.approx(list(pred), abs=0.01)
+            await m.wait()
+
+    run(main())

@@ -464,8 +464,10 @@ class Picker:
 
     async def _approach_path(self, h, here: Pose, yaw: float, z_grip: float, enc0: float,
                              blend_descent: bool):
-        """(approach waypoints, descent waypoints), tracked: each target shifted by the
-        belt travel since capture plus the belt speed times its predicted arrival."""
+        """(approach waypoints, descent waypoints, when the descent begins s from
+        now), tracked: each target shifted by the belt travel since capture plus the
+        belt speed times its arrival as the gantry predicts it (``Gantry.predict``:
+        a controller with its own look-ahead predicts by that)."""
         from drivers.gantry.path import Waypoint, plan_path
 
         s = self.s
@@ -481,17 +483,18 @@ class Picker:
         fixed.append((Pose(h["x"], h["y"], z_grip, yaw), 0.0, True))
         travel = (await self.plc.belt_position()) - enc0
         arrivals = [0.0] * len(fixed)
+        predict = getattr(self.gantry, "predict", None)
         for _ in range(3):                  # predict where each target is when we get there
             wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
                                         if tracked else 0.0), p.y, p.z, p.yaw), b)
                    for k, (p, b, tracked) in enumerate(fixed)]
-            path = plan_path(here, wps, self.limits)
-            arrivals = list(path.arrivals)
             if self.belt_speed <= 0:
                 break
-        # when the descent begins (s from now): the last approach segment's start
-        # plus its own duration minus nothing (conservative: the zone ends it later)
-        descent = path.segments[n_approach]
+            arrivals = (list(predict(here, wps)) if predict is not None
+                        else list(plan_path(here, wps, self.limits).arrivals))
+        # when the descent begins (s from now): the host plan's descent segment start
+        # (conservative: the zone ends the approach later)
+        descent = plan_path(here, wps, self.limits).segments[n_approach]
         return wps[:n_approach], wps[n_approach:], descent.t0
 
     async def _lift(self) -> None:

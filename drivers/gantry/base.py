@@ -249,6 +249,16 @@ class Gantry(Latching, abc.ABC):
         motion.halt = self.halt
         return motion
 
+    def predict(self, start: Pose, waypoints, speed: float = 1.0) -> tuple[float, ...]:
+        """Arrival times (s from the start) at each waypoint of a path from
+        ``start`` as ``queue`` would predict them, without sending anything
+        (conveyor tracking shifts each target by the belt travel until its
+        arrival). Default: the host planner (``drivers.gantry.path``); a backend
+        whose controller plans its own way predicts by that."""
+        from drivers.gantry.path import plan_path
+
+        return tuple(plan_path(start, waypoints, self.limits, speed).arrivals)
+
     async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
         """Send the checked path (see ``queue``); ``stops``: the ``stop_count`` when
         it was queued (a stop or halt since then ends it, sending nothing more).

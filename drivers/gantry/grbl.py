@@ -705,6 +705,24 @@ class GrblGantry(Gantry):
         here = self._machine_now()
         if here is None:
             raise DeviceLost(self.name, "no status report yet")
+        lines, targets, arrivals = self._stream_plan(here, waypoints, speed)
+        motion = Motion(tuple(w.pose for w in waypoints), tuple(arrivals))
+        tol = [(self.yaw_tolerance if ax == "yaw" else self.tolerance) * SCALE[ax]
+               for ax in self.axes]
+        return motion.start(self._stream_path(motion, lines, here, targets, tol, timeout,
+                                              stops))
+
+    def predict(self, start: Pose, waypoints, speed: float = 1.0) -> tuple[float, ...]:
+        """Arrival times as ``queue`` predicts them: the look-ahead model
+        (``grbl_plan.predict``) over the lines it would stream from ``start``."""
+        from drivers.gantry.path import Waypoint
+
+        wps = [w if isinstance(w, Waypoint) else Waypoint(w) for w in waypoints]
+        return tuple(self._stream_plan(self._machine_of(start), wps, speed)[2])
+
+    def _stream_plan(self, here, waypoints, speed: float):
+        """(lines, machine targets, predicted arrivals) of a path from machine
+        position ``here``."""
         targets = [self._machine_of(w.pose) for w in waypoints]
         lines: list[tuple[str, int | None]] = []
         feeds, at = [], here
@@ -724,11 +742,7 @@ class GrblGantry(Gantry):
             here, targets, feeds, stops_at, [self.settings[110 + i] for i in range(n)],
             [self.settings[120 + i] for i in range(n)], float(self.settings.get(11, 0.0)),
             dwell=0.01)
-        motion = Motion(tuple(w.pose for w in waypoints), tuple(arrivals))
-        tol = [(self.yaw_tolerance if ax == "yaw" else self.tolerance) * SCALE[ax]
-               for ax in self.axes]
-        return motion.start(self._stream_path(motion, lines, here, targets, tol, timeout,
-                                              stops))
+        return lines, targets, arrivals
 
     async def _stream_path(self, motion: Motion, lines: list[tuple[str, int | None]],
                            here: tuple[float, ...], targets: list[tuple[float, ...]],

@@ -53,18 +53,21 @@ def test_safe_stop_in_every_phase_leaves_no_motion_after_it(tmp_path, phase, del
         loop = asyncio.get_running_loop()
 
         armed = [True]
+        stops: list[asyncio.Task] = []
 
         def inject(p):
             if p is phase and armed[0]:      # once: a second decision may begin within delay
                 armed[0] = False
-                loop.call_later(delay, lambda: loop.create_task(
-                    sup.safe_stop(f"injected in {p.value}")))
+                loop.call_later(delay, lambda: stops.append(loop.create_task(
+                    sup.safe_stop(f"injected in {p.value}"))))
 
         await sup.rpc_start()
         await _until(lambda: sup.picker is not None, "picker")
         sup.picker.on_phase.append(inject)
         await _until(lambda: at_fault, f"the fault in {phase.value}")
         await _until(lambda: sup._job_task is None, "the job to end")
+        # the halt lands at the end of the world step in flight (the lockstep's grain)
+        await stops[0]
         n = at_fault[0]
         with world.lock:
             pose = dict(world.gantry.position)
@@ -357,7 +360,8 @@ def test_an_unexpected_error_in_the_picking_job_is_a_safe_stop(tmp_path):
         sup.planner.plan = broken
         await _until(lambda: sup.state.label == "fault", "fault")
         assert "ValueError('Input X contains NaN')" in sup.fault
-        assert world.belt_speed == 0.0
+        # the safe stop halts the devices after it entered FAULT
+        await _until(lambda: world.belt_speed == 0.0, "the belt halted", 5.0)
         sup.request_stop()
         await run
 

@@ -395,16 +395,21 @@ class Picker:
         # gantry z is the closed-tip height; at contact the tips (opening w)
         # sit at the handle height
         z_grip = max(s.z_min, h["z"] - float(self.geometry.lift(h["opening"])))
-        # blend the descent into the approach only if the fingers will be open to
-        # open_w before it begins: already there, or the release opens them to
-        # open_w and has time enough (predicted at finger_speed, with a margin)
+        # blend the descent into the approach only if the fingers will be at open_w
+        # before it begins, predicted at finger_speed with a 0.1 s margin: the
+        # release still opening them goes on to its width first, then they move to
+        # open_w while the gantry travels
         sensed = await self.gripper.opening()
+        v = max(s.finger_speed, 1e-3)
         releasing = self._opening is not None and not self._opening.done()
-        to_go = abs(sensed - open_w) / max(s.finger_speed, 1e-3)
+        if releasing:
+            w_rel = self._release_width
+            to_go = (abs(w_rel - sensed) + abs(w_rel - open_w)) / v
+        else:
+            to_go = abs(sensed - open_w) / v
+        at_width = not releasing and abs(sensed - open_w) <= 0.005
         approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, enc0, True)
-        fingers_open = s.blend > 0 and (
-            (not releasing and to_go <= 0.005 / max(s.finger_speed, 1e-3))
-            or (releasing and self._release_width == open_w and to_go + 0.1 <= t_zone))
+        fingers_open = s.blend > 0 and (at_width or to_go + 0.1 <= t_zone)
         if not fingers_open:
             approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, False)
         # where the gantry would get each target: out of travel is no attempt
@@ -413,20 +418,39 @@ class Picker:
             return PickResult("nothing", "out_of_reach", handle=h, score=score, phases=phases,
                               plan=plan, model_version=version, encoder_at_capture=enc0)
         if fingers_open:
-            # one path: the descent flows out of the approach (the fingers are open)
+            # one path: the descent flows out of the approach, the fingers moving to
+            # open_w on the way (done before the descent begins, by the prediction)
             motion = await self.gantry.queue(approach + descend, timeout=s.phase_timeout)
+            opening = None if at_width else asyncio.ensure_future(self._open(open_w))
+            if opening is not None:         # a gripper error stops the path at once
+                opening.add_done_callback(
+                    lambda t: None if t.cancelled() or t.exception() is None
+                    else motion.cancel())
+
+            async def leg(i: int) -> None:
+                try:
+                    await motion.wait(i)
+                except BaseException:       # the path ended by a gripper error: that one
+                    if (opening is not None and opening.done() and not opening.cancelled()
+                            and opening.exception() is not None):
+                        raise opening.exception() from None
+                    raise
 
             async def down() -> None:
-                await motion.wait()
-                # the release opening the fingers must be done, its errors seen, before
-                # the close: one command to the gripper at a time
+                await leg(-1)
+                # the fingers' commands must be done, their errors seen, before the
+                # close: one command to the gripper at a time
+                if opening is not None:
+                    await opening
                 await self.settle_release()
 
             try:
-                await self._timed(Phase.APPROACH, motion.wait(len(approach) - 1), phases)
+                await self._timed(Phase.APPROACH, leg(len(approach) - 1), phases)
                 await self._timed(Phase.DESCEND, down(), phases)
             except BaseException:
                 motion.cancel()             # halted, not left running
+                if opening is not None and not opening.done():
+                    opening.cancel()
                 raise
         else:
             async def go() -> None:

@@ -22,11 +22,14 @@ JSON line.
 
     nice python tools/cycle_time.py --attempts 200 --out out/cycle
     python tools/cycle_time.py --quick --out /tmp/cycle
-    python tools/cycle_time.py --config config/sim-wire.toml --arms charged --out out/wire
+    python tools/cycle_time.py --config config/sim-wire.toml --arms charged \
+        --calibration out/cycle/calibration.json --out out/wire
 
 With ``--config`` of a cell whose devices are wire drivers against emulators
 (sim-wire), the world runs in wall time: computing is charged by itself, so
 only ``charged`` and ``rest`` mean anything there (``free`` is refused).
+``--calibration`` starts every arm from that calibration file (e.g. one the
+sim run made of the same world) instead of calibrating first.
 """
 
 from __future__ import annotations
@@ -107,6 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--config", type=Path, default=ex.SIM,
                     help="the cell's config (default config/sim.toml)")
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="start from this calibration file instead of calibrating")
     args = ap.parse_args(argv)
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
     unknown = [a for a in arms if a not in ARMS]
@@ -123,19 +128,25 @@ def main(argv=None) -> int:
         extra = {"sim": {"objects": 25}, "learning": {"min_samples": 10, "min_per_class": 2}}
     for item in args.set:
         extra = ex.cfgmod.merge(extra, ex.cfgmod.parse_override(item))
+    if args.calibration is not None and not args.calibration.is_file():
+        ap.error(f"--calibration {args.calibration}: no such file")
     # one calibration for all arms (a run of one pick), so all start on the same world
+    args.out.mkdir(parents=True, exist_ok=True)
     calib = args.out / "calibration.json"
     if calib.exists():
         calib.unlink()                      # never a file from another run
-    state = args.out / "calibrate"
-    if state.exists():
-        shutil.rmtree(state)
-    ex.run(state, ex.overrides(state, args.seed, ex.cfgmod.merge(
-        {"cell": {"max_picks": 1, "mode": "continuous"}}, extra)), [], config=args.config)
-    if not (state / "calibration.json").exists():
-        print(f"the daemon did not calibrate (see {state})")
-        return 1
-    shutil.copy(state / "calibration.json", calib)
+    if args.calibration is not None:
+        shutil.copy(args.calibration, calib)
+    else:
+        state = args.out / "calibrate"
+        if state.exists():
+            shutil.rmtree(state)
+        ex.run(state, ex.overrides(state, args.seed, ex.cfgmod.merge(
+            {"cell": {"max_picks": 1, "mode": "continuous"}}, extra)), [], config=args.config)
+        if not (state / "calibration.json").exists():
+            print(f"the daemon did not calibrate (see {state})")
+            return 1
+        shutil.copy(state / "calibration.json", calib)
 
     out: dict = {}
     for arm in arms:

@@ -27,7 +27,6 @@ JSON line. ``--report`` only reads existing CSVs.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import csv
 import json
 import shutil
@@ -47,35 +46,10 @@ SCHEDULE = {"learning": {"schedule": "interval", "interval": 10.0, "lockstep": T
 
 
 def run(state: Path, ov: dict, scorer: ex.Scorer, calibration: Path):
-    """``experiment.run`` from ``calibration``; returns the Supervisor."""
-    from zenpickd import logs
-    from zenpickd.supervisor import Supervisor
-
-    state.mkdir(parents=True, exist_ok=True)
-    if calibration.exists():
-        shutil.copy(calibration, state / "calibration.json")
-    cfg = ex.cfgmod.load(ex.SIM, ov)
-    fh = open(state / "zenpickd.log", "a", buffering=1)  # noqa: SIM115
-    logs.configure(cfg.log_level, json=True, stream=fh)
-    sup = Supervisor(cfg)
-    sup.trainer_stderr = fh
-    sup.observers.append(scorer)
-
-    async def main():
-        task = asyncio.create_task(sup.run())
-        while sup.devices is None or sup.devices.world is None:
-            if task.done():
-                break
-            await asyncio.sleep(0.05)
-        if sup.devices is not None:
-            scorer.start(sup.devices.world)
-        return await task
-
-    try:
-        asyncio.run(main())
-    finally:
-        fh.close()
-    return sup
+    """``experiment.run`` from ``calibration``, ``scorer`` started on the world;
+    returns the Supervisor."""
+    return ex.run(state, ov, [scorer], calibration=calibration,
+                  on_ready=lambda sup: scorer.start(sup.devices.world))
 
 
 def read(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -56,11 +56,19 @@ class SimGantry(Gantry):
         with w.lock:
             w.gantry.command(target, speed)
 
+        await self._advance(lambda: not w.gantry.moving, timeout, stops, f"move to {pose}")
+        return await self.pose()
+
+    async def _advance(self, reached, timeout: float, stops: int, what: str) -> None:
+        """Step the world until ``reached()``, an e-stop or a stop since ``stops``;
+        halted on a timeout; DeviceFault on the e-stop, DeviceError on the stop."""
+        w = self.world
+
         def done() -> bool:
-            return not w.gantry.moving or w.estop or self.stop_count != stops
+            return reached() or w.estop or self.stop_count != stops
 
         try:
-            await advance_until(w, done, timeout, self.name, f"move to {pose}")
+            await advance_until(w, done, timeout, self.name, what)
         except DeviceError:
             with w.lock:
                 w.gantry.halt()
@@ -68,8 +76,7 @@ class SimGantry(Gantry):
         if w.estop:
             raise DeviceFault(self.name, "e-stop active")
         if self.stop_count != stops:
-            raise DeviceError(self.name, f"move to {pose}: stopped ({self.latch.reason})")
-        return await self.pose()
+            raise DeviceError(self.name, f"{what}: stopped ({self.latch.reason})")
 
     async def _queue(self, waypoints, speed: float, timeout: float, stops: int) -> Motion:
         """The whole path planned blended (``drivers.gantry.path``) and run by the
@@ -87,21 +94,10 @@ class SimGantry(Gantry):
 
         async def run() -> None:
             for i, arr in enumerate(plan.arrivals):
-                def there(arr=arr) -> bool:
-                    return (w.t - t_start >= arr - 1e-9 or not w.gantry.moving or w.estop
-                            or self.stop_count != stops)
                 left = max(0.0, arr - (w.t - t_start))
-                try:
-                    await advance_until(w, there, left + timeout, self.name,
-                                        f"path to waypoint {i} {waypoints[i].pose}")
-                except DeviceError:
-                    with w.lock:
-                        w.gantry.halt()
-                    raise
-                if w.estop:
-                    raise DeviceFault(self.name, "e-stop active")
-                if self.stop_count != stops:
-                    raise DeviceError(self.name, f"path stopped ({self.latch.reason})")
+                await self._advance(
+                    lambda arr=arr: w.t - t_start >= arr - 1e-9 or not w.gantry.moving,
+                    left + timeout, stops, f"path to waypoint {i} {waypoints[i].pose}")
                 # where it was at the arrival (the world may have stepped a little past)
                 motion.arrived(plan.pose(arr) if w.t - t_start >= arr else await self.pose())
 

@@ -13,6 +13,7 @@ import asyncio
 import pytest
 from cellkit import kinematic_supervisor
 
+from zenpickd.control import RpcError
 from zenpickd.jobs import MOTION_OWNER
 from zenpickd.picking import Phase
 
@@ -551,5 +552,52 @@ def test_disk_below_the_warning_level_warns_and_picking_goes_on(tmp_path):
         await sup.rpc_stop()
         sup.request_stop()
         await run
+
+    asyncio.run(main())
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.01, 0.03])
+def test_a_safe_stop_in_a_blended_descent_with_the_fingers_opening_stops_both(tmp_path, delay):
+    """The descent queued with the approach while the fingers move to the handle's
+    opening (two devices in motion for one step): a safe stop there leaves
+    nothing moving and nothing sent, and only a reset leaves FAULT."""
+    async def main():
+        sup, world = kinematic_supervisor(tmp_path, p_hold=1.0)
+        world.tagger = MOTION_OWNER.get
+        run = await _up(sup)
+        safe_z = sup.cfg.gantry.safe_z
+        at_fault: list[int] = []
+        sup.state.listeners.append(
+            lambda t: at_fault.append(len(world.commands)) if t.request == "fault" else None)
+        loop = asyncio.get_running_loop()
+        stops: list[asyncio.Task] = []
+
+        def inject(p):
+            gantry = [c for c in world.commands if c.kind == "gantry"]
+            blended = p is Phase.APPROACH and gantry and gantry[-1].value["z"] < safe_z - 0.05
+            if blended and not stops:             # the path ends at the grasp: blended
+                loop.call_later(delay, lambda: stops.append(loop.create_task(
+                    sup.safe_stop("injected in a blended descent"))))
+
+        await sup.rpc_start()
+        await _until(lambda: sup.picker is not None, "picker")
+        sup.picker.on_phase.append(inject)
+        await _until(lambda: at_fault, "a blended descent and the fault in it", 60)
+        await _until(lambda: stops and sup._job_task is None, "the job to end")
+        await stops[0]
+        n = at_fault[0]
+        with world.lock:
+            pose = dict(world.gantry.position)
+        await sup.devices.clock.sleep(3.0)
+        assert world.commands[n:] == [], world.commands[n:]     # no gantry, no gripper
+        assert not world.gantry.moving and world.gantry.position == pose
+        assert sup.state.label == "fault"
+        with pytest.raises(RpcError):                 # calibrate cannot clear it
+            await sup.rpc_calibrate()
+        assert sup.state.label == "fault" and world.commands[n:] == []
+        await sup.rpc_estop_reset()
+        assert sup.state.label == "idle" and world.commands[n:] == []
+        sup.request_stop()
+        assert await run == 0
 
     asyncio.run(main())

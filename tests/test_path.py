@@ -16,7 +16,7 @@ from drivers.gantry.path import Waypoint, plan_path, rest_to_rest
 LIM = MotionLimits()
 coord = st.floats(0.0, 1.4, allow_nan=False)
 poses = st.builds(Pose, coord, coord, st.floats(0.0, 0.6), st.floats(-3.0, 3.0))
-paths = st.lists(st.tuples(poses, st.sampled_from([0.0, 0.01, 0.05, 0.2])), min_size=1,
+paths = st.lists(st.tuples(poses, st.sampled_from([0.0, 0.01, 0.05, 0.2, 0.6])), min_size=1,
                  max_size=5)
 
 
@@ -67,6 +67,23 @@ def test_an_approach_flowing_into_a_descent_saves_the_ramp_time():
     # the descent starts before the travel ends, never below the grasp height
     _, pos, _ = _sample(blended)
     assert pos[:, 2].min() >= 0.1 - 1e-9
+
+
+def test_a_drop_sharing_no_axis_with_the_travel_overlaps_it_for_the_whole_zone():
+    start = Pose(0.0, 0.0, 0.45)
+    above, low = Pose(1.0, 0.0, 0.45), Pose(1.0, 0.0, 0.15)
+    plan = plan_path(start, [Waypoint(above, 0.3), low], LIM)
+    travel, drop = plan.segments
+    # the drop starts when the travel has 0.3 m left: longer than any ramp
+    assert travel.t0 + travel.duration - drop.t0 > 0.2
+    assert plan.pose(drop.t0).x == pytest.approx(0.7, abs=1e-6)
+    assert plan.pose(drop.t0).z == pytest.approx(0.45)
+    # the travel's own duration is unchanged: only the drop moved earlier
+    assert plan.duration < rest_to_rest(start, above, LIM) + rest_to_rest(above, low, LIM) - 0.2
+    # a shared axis (z in both) keeps the ramp bound
+    shared = plan_path(start, [Waypoint(Pose(1.0, 0.0, 0.40), 0.3), low], LIM)
+    t1, t2 = shared.segments
+    assert t1.t0 + t1.duration - t2.t0 <= min(t1.ramp, t2.ramp) + 1e-9
 
 
 def test_a_corner_where_an_axis_turns_back_is_not_blended():

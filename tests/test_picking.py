@@ -37,6 +37,7 @@ class FixedPlanner:
 
     def __init__(self, planner: Planner, handle: dict) -> None:
         self.planner, self.handle = planner, handle
+        self.grid = planner.grid
 
     def plan(self, depth, model, rng):
         plan = self.planner.plan(depth, model, rng)
@@ -166,3 +167,66 @@ def test_a_readback_past_the_yaw_travel_by_rounding_faults_no_move():
     res = asyncio.run(main())
     assert res.attempted and res.reason != "", res
     assert res.handle["angle"] == 0.0
+
+
+TOWER = WasteSpec("brick", [Part("box", half_extents=(0.04, 0.04, 0.125))], 0.4, 0.8,
+                  (0.08, 0.08, 0.25))
+
+
+def _approach_over(tower_at, mouth=(0.35, 1.15, 1.05, 1.5)):
+    """Pick the box at (0.5, 0.5) from the chute with an optional 0.25 m tower;
+    returns (result, the approach's path plan, the release pose, chute count gain)."""
+    w = World(seed=3, objects=EMPTY)
+    w.add_object(BOX, (0.5, 0.5, 0.031))
+    if tower_at is not None:
+        w.add_object(TOWER, (*tower_at, 0.126))
+    w.step(0.5)
+    plans = []
+    real = w.gantry.command_plan
+    w.gantry.command_plan = lambda plan: (plans.append(plan), real(plan))[1]
+
+    async def main():
+        picker = _picker(w, None)
+        picker.s.chute_mouth = mouth
+        await _up(picker)
+        await picker.gantry.move_to(Pose(0.75, 1.3, 0.45, 0.0))
+        plans.clear()
+        x0 = w.object_pose(next(iter(w._objs)))[0][0]
+        picker.planner = FixedPlanner(_planner(w), _across(x0, 0.5))
+        chute0 = w.chute_count
+        res = await picker.pick()
+        release = await picker.gantry.pose()
+        await picker.settle_release()
+        await picker.clock.sleep(1.0)
+        return res, release, w.chute_count - chute0
+
+    res, release, gained = asyncio.run(main())
+    return res, plans[0], release, gained
+
+
+def test_the_approach_follows_the_pile_and_keeps_its_clearance_over_a_tower():
+    s = PickSettings()
+    # no tower: the approach arrives low over the box, the descent is short
+    res, plan, release, gained = _approach_over(None)
+    assert res.verdict == "success" and gained == 1
+    travel = plan.segments[-2]
+    arrived = plan.pose(travel.t0 + travel.duration)    # the travel over, x-y at the box
+    assert arrived.z < s.safe_z - 0.15                  # the descent began long before
+    assert res.phases["descend"] < 0.8 * move_time(Pose(0.5, 0.5, s.safe_z, 0.0),
+                                                   Pose(0.5, 0.5, 0.0, 0.0), MotionLimits())
+    # released over the chute mouth's point nearest the grasp, 0.15 m inside
+    assert release.x == pytest.approx(0.5, abs=0.01)
+    assert release.y == pytest.approx(1.05 + s.chute_margin, abs=0.01)
+    # a 0.25 m tower under the straight line, and one beside the handle (its edge
+    # 5 cm from the fingers): until over the box, never lower than its top
+    # plus the clearance where the fingers (0.11 m apart, 2 cm thick) could meet it
+    for at in ((0.55, 0.66), (0.62, 0.5)):
+        res, plan, _, gained = _approach_over(at)
+        assert res.verdict == "success" and gained == 1
+        worst = math.inf
+        travel = plan.segments[-2]
+        for t in np.linspace(0.0, travel.t0 + travel.duration - 1e-3, 600):
+            p = plan.pose(t)
+            if math.hypot(p.x - at[0], p.y - at[1]) < 0.04 * math.sqrt(2) + 0.11 / 2 + 0.02:
+                worst = min(worst, p.z)
+        assert worst >= 0.25 + s.pile_clearance - 0.02, (at, worst)

@@ -111,6 +111,11 @@ class GantryConfig(DeviceConfig):
     """Travel height above the belt, metres."""
     chute: tuple[float, float, float] = (0.75, 1.3, 0.45)
     """Gantry (x, y, z) above the chute where objects are released."""
+    chute_mouth: tuple[float, float, float, float] | None = None
+    """The chute's mouth (x0, x1, y0, y1, m, gantry frame; the part within the
+    gantry's travel): an object released anywhere over it falls in. Set, the
+    release is over its point nearest the grasp, ``picking.chute_margin`` inside
+    its edges, at ``chute``'s z; unset, over ``chute``."""
     park: tuple[float, float, float] = (0.75, 1.3, 0.6)
     home_timeout: float = Field(default=60.0, gt=0.0)
     travel: TravelConfig = Field(default_factory=lambda: TravelConfig())
@@ -177,6 +182,20 @@ class PickingConfig(_Strict):
     finger_speed: float = Field(default=0.5, gt=0.0)
     """The slowest opening speed of the fingers (m/s), to predict when they are open."""
     lift_height: float = Field(default=0.40, gt=0.0)
+    follow_pile: bool = True
+    """Over the grid, approach at the height of the pile under the path plus
+    pile_clearance instead of gantry.safe_z (outside the grid: safe_z)."""
+    pile_clearance: float = Field(default=0.08, ge=0.02)
+    """Height (m) the closed tips keep over the highest cell under the approach
+    (a shadow counts at its highest possible height)."""
+    pile_margin: float = Field(default=0.05, ge=0.0)
+    """Added to the open gripper's footprint radius (m) where the approach reads
+    the heightmap (the belt's travel meanwhile, noise)."""
+    chute_margin: float = Field(default=0.15, ge=0.0)
+    """How far inside the edges of gantry.chute_mouth the release is (m)."""
+    release_gap: float = Field(default=0.05, ge=0.02)
+    """Without the next handle's opening, the release opens this much wider than
+    the fingers closed (m): enough to let go, little to close again."""
     belt_speed: float = Field(default=0.05, ge=0.0)
     """Belt speed in continuous mode, m/s."""
     clean_advance: float = Field(default=0.15, gt=0.0)
@@ -379,6 +398,12 @@ def _check_geometry(cfg: Config) -> None:
         for axis, v in zip(("x", "y", "z"), getattr(gc, key), strict=True):
             inside(f"gantry.{key}.{axis}", axis, v)
     inside("gantry.safe_z", "z", gc.safe_z)
+    if gc.chute_mouth is not None:
+        x0, x1, y0, y1 = gc.chute_mouth
+        if not (x0 < x1 and y0 < y1):
+            raise ValueError(f"gantry.chute_mouth = {list(gc.chute_mouth)}: need x0 < x1, y0 < y1")
+        for i, (axis, v) in enumerate(zip("xxyy", gc.chute_mouth, strict=True)):
+            inside(f"gantry.chute_mouth[{i}]", axis, v)
     inside("picking.lift_height", "z", cfg.picking.lift_height)
     gr = cfg.grid
     for axis, lo, n in (("x", gr.x0, gr.nx), ("y", gr.y0, gr.ny)):

@@ -97,6 +97,22 @@ class PickSettings:
     finger_speed: float = 0.5
     """The slowest the opening changes (m/s): whether the fingers are open before
     a blended descent begins is predicted with it (with a margin)."""
+    follow_pile: bool = True
+    """Over the grid, approach at the pile's height under the path plus
+    ``pile_clearance`` instead of ``safe_z`` (outside the grid: ``safe_z``)."""
+    pile_clearance: float = 0.08
+    """Height (m) the gantry's closed tips keep over the highest cell under the
+    approach's footprint (shadows count at their highest possible height)."""
+    pile_margin: float = 0.05
+    """Added to the open gripper's footprint radius (m) where the heightmap under
+    the approach is read (the belt's travel during the approach, noise)."""
+    chute_mouth: tuple[float, float, float, float] | None = None
+    """The chute's mouth (x0, x1, y0, y1, m): released over its point nearest the
+    grasp, ``chute_margin`` inside its edges (None: over ``chute``)."""
+    chute_margin: float = 0.15
+    release_gap: float = 0.05
+    """Without the next handle's opening, the release opens this much wider (m)
+    than the fingers closed on the object."""
 
 
 @dataclass
@@ -408,10 +424,22 @@ class Picker:
         else:
             to_go = abs(sensed - open_w) / v
         at_width = not releasing and abs(sensed - open_w) <= 0.005
-        approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, enc0, True)
-        fingers_open = s.blend > 0 and (at_width or to_go + 0.1 <= t_zone)
+        # the widest the fingers are on the way: the footprint the approach must clear;
+        # the descent begins over the pile as early as it clears it, else s.blend
+        # before the travel's end, else after it (and always after it at blend 0)
+        span = max(open_w, sensed, self._release_width or 0.0 if releasing else 0.0)
+        travel = (await self.plc.belt_position()) - enc0
+        zones = ([self._pile_zone(plan, h, here, yaw, travel, z_grip, span), s.blend]
+                 if s.blend > 0 else [])
+        fingers_open = False
+        for zone in sorted({z for z in zones if z > 0.0}, reverse=True):
+            approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, enc0,
+                                                                  zone)
+            if at_width or to_go + 0.1 <= t_zone:
+                fingers_open = True
+                break
         if not fingers_open:
-            approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, False)
+            approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, 0.0)
         # where the gantry would get each target: out of travel is no attempt
         reach = getattr(self.gantry, "reachable", None)
         if reach is not None and not all(reach(w.pose) for w in approach + descend):
@@ -487,31 +515,35 @@ class Picker:
             await charge(dt)
 
     async def _approach_path(self, h, here: Pose, yaw: float, z_grip: float, enc0: float,
-                             blend_descent: bool):
+                             zone: float):
         """(approach waypoints, descent waypoints, when the descent begins s from
-        now), tracked: each target shifted by the belt travel since capture plus the
-        belt speed times its arrival as the gantry predicts it (``Gantry.predict``:
-        a controller with its own look-ahead predicts by that)."""
+        now): the descent begins ``zone`` m (x-y) before the travel ends (0: after
+        it). Tracked: the targets over the handle shifted by the belt travel since
+        capture plus the belt speed times the grasp's arrival as the gantry
+        predicts it (``Gantry.predict``: a controller with its own look-ahead
+        predicts by that)."""
         from drivers.gantry.path import Waypoint, plan_path
 
         s = self.s
+        travel = (await self.plc.belt_position()) - enc0
         fixed: list[tuple[Pose, float, bool]] = []          # (pose, blend, tracked)
         if here.z < s.safe_z - 1e-3:
             fixed.append((self._clamp(Pose(here.x, here.y, s.safe_z, here.yaw)), s.blend, False))
-        fixed.append((Pose(h["x"], h["y"], s.safe_z, yaw), s.blend if blend_descent else 0.0,
-                      True))
+        fixed.append((Pose(h["x"], h["y"], s.safe_z, yaw), zone, True))
         if s.approach_clearance > 0:
             z_pre = min(max(z_grip, h["z"]) + s.approach_clearance, s.safe_z)
             fixed.append((Pose(h["x"], h["y"], z_pre, yaw), 0.0, True))
         n_approach = len(fixed)
         fixed.append((Pose(h["x"], h["y"], z_grip, yaw), 0.0, True))
-        travel = (await self.plc.belt_position()) - enc0
         arrivals = [0.0] * len(fixed)
         predict = getattr(self.gantry, "predict", None)
-        for _ in range(3):                  # predict where each target is when we get there
-            wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[k])
+        # predict where the handle is when the tips get there: every waypoint over it
+        # at that x, so the descent is straight down (no x to share with the travel,
+        # the zone overlaps them freely); the handle moves a few mm meanwhile
+        for _ in range(3):
+            wps = [Waypoint(Pose(p.x + ((travel + self.belt_speed * arrivals[-1])
                                         if tracked else 0.0), p.y, p.z, p.yaw), b)
-                   for k, (p, b, tracked) in enumerate(fixed)]
+                   for p, b, tracked in fixed]
             if self.belt_speed <= 0:
                 break
             arrivals = (list(predict(here, wps)) if predict is not None
@@ -520,6 +552,47 @@ class Picker:
         # (conservative: the zone ends the approach later)
         descent = plan_path(here, wps, self.limits).segments[n_approach]
         return wps[:n_approach], wps[n_approach:], descent.t0
+
+    def _pile_zone(self, plan, h, here: Pose, yaw: float, travel: float, z_grip: float,
+                   span: float) -> float:
+        """How far (m, x-y) before the handle the descent may begin: from there on
+        the gripper's footprint (its fingers ``span`` m apart at most) covers only
+        grid cells, each ``pile_clearance`` under the descending tips until they
+        are over the handle, and no cell off the grid or as high as the travel
+        height (heights in the frame at capture: the gantry's x less the belt
+        travel). 0 without a heightmap or ``follow_pile``."""
+        from drivers.gantry.path import plan_path
+
+        s = self.s
+        grid = getattr(self.planner, "grid", None)
+        hm = getattr(plan, "heightmap", None)
+        if not s.follow_pile or grid is None or hm is None:
+            return 0.0
+        from zenpickd.perception.clearance import descent_over
+
+        g = self.geometry
+        a = (here.x - travel, here.y)
+        b = (h["x"], h["y"])
+        radius = max(span / 2 + g.finger_thickness, g.finger_width / 2) + s.pile_margin
+        d = descent_over(hm, grid, a, b, radius, s.safe_z - s.pile_clearance)
+        if d.entry >= 1.0:
+            return 0.0
+        r_entry = (1.0 - d.entry) * math.hypot(b[0] - a[0], b[1] - a[1])
+        z_over = d.top + s.pile_clearance          # the tips stay over this until over b
+        if z_over >= s.safe_z:
+            return 0.0
+        # the drop's time to z_over, and how far the travel has left for that long
+        above = Pose(h["x"] + travel, h["y"], s.safe_z, yaw)
+        drop = plan_path(above, [Pose(above.x, above.y, z_grip, yaw)], self.limits)
+        lo, hi = 0.0, drop.duration
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if drop.pose(mid).z >= z_over else (lo, mid)
+        start = here if here.z >= s.safe_z - 1e-3 else Pose(here.x, here.y, s.safe_z, here.yaw)
+        go = plan_path(start, [above], self.limits)
+        p = go.pose(max(0.0, go.duration - lo))
+        r_clear = math.hypot(above.x - p.x, above.y - p.y)
+        return max(0.0, min(r_entry, r_clear))
 
     async def _lift(self) -> None:
         p = await self.gantry.pose()
@@ -573,8 +646,8 @@ class Picker:
         s = self.s
         p = await self.gantry.pose()
         lift = self._clamp(Pose(p.x, p.y, max(s.lift_height, p.z), p.yaw))
-        cx, cy, cz = s.chute
-        chute = self._clamp(Pose(cx, cy, max(cz, lift.z), p.yaw))
+        cx, cy = self.release_point(p.x, p.y)
+        chute = self._clamp(Pose(cx, cy, max(s.chute[2], lift.z), p.yaw))
         motion = await self.gantry.queue([Waypoint(lift, s.blend), chute],
                                          timeout=s.phase_timeout)
         lowest = [math.inf]
@@ -596,11 +669,27 @@ class Picker:
             return "failure", "slipped_in_throw"
         return "success", "held_to_chute"
 
+    def release_point(self, x: float, y: float) -> tuple[float, float]:
+        """Where over the chute to release an object grasped at (x, y) (m): the
+        point of the mouth, ``chute_margin`` inside its edges, nearest the grasp
+        (the mouth's centre where the margin leaves nothing); ``chute`` without
+        a mouth."""
+        s = self.s
+        if s.chute_mouth is None:
+            return s.chute[0], s.chute[1]
+        x0, x1, y0, y1 = s.chute_mouth
+        m = s.chute_margin
+        lo_x, hi_x = (x0 + m, x1 - m) if x1 - x0 > 2 * m else ((x0 + x1) / 2,) * 2
+        lo_y, hi_y = (y0 + m, y1 - m) if y1 - y0 > 2 * m else ((y0 + y1) / 2,) * 2
+        return min(max(x, lo_x), hi_x), min(max(y, lo_y), hi_y)
+
     def _release(self, closed: float) -> None:
         """Open the fingers at the chute: to the next handle's opening when the next
         decision is made and it is wide enough to let the held object go, so the
-        next approach can descend without waiting for the fingers; else wide open."""
-        width = self.geometry.max_opening
+        next approach can descend without waiting for the fingers; else
+        ``release_gap`` wider than they closed (enough to let go, and little to
+        close again for the next handle)."""
+        width = min(closed + self.s.release_gap, self.geometry.max_opening)
         nxt = self._prefetch
         if nxt is not None and nxt.done() and not nxt.cancelled() and nxt.exception() is None:
             dec = nxt.result()

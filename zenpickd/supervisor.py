@@ -340,7 +340,10 @@ class Supervisor:
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
             release_dwell=p.release_dwell, blend=p.blend, prefetch=p.prefetch,
             view=Grid(**cfg.grid.model_dump()).extent, max_frame_age=p.max_frame_age,
-            replan_radius=p.replan_radius, finger_speed=p.finger_speed)
+            replan_radius=p.replan_radius, finger_speed=p.finger_speed,
+            follow_pile=p.follow_pile, pile_clearance=p.pile_clearance,
+            pile_margin=p.pile_margin, chute_margin=p.chute_margin, release_gap=p.release_gap,
+            chute_mouth=None if cfg.gantry.chute_mouth is None else tuple(cfg.gantry.chute_mouth))
         from zenpickd.perception.frames import FrameLimits
 
         f = cfg.frames

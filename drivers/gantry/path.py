@@ -16,9 +16,12 @@ path is the sum of the segments' displacements, overlapped in time at the
 zones. Over an overlap one segment decelerates while the next accelerates,
 so an axis the two share never goes faster than either segment's peak, and
 its acceleration stays within the limit (a corner where an axis turns back
-is not blended: there the two decelerations would add up); the path
-passes within r of the waypoint. ``blend`` = 0 stops exactly at the
-waypoint (a rest-to-rest move, as ``move_to``).
+is not blended: there the two decelerations would add up); the overlap is
+then at most the shorter ramp. Two segments that share no axis (a travel in
+x-y and a drop in z) overlap for as long as the zone lasts: each axis still
+follows one segment at a time. The path passes within r of the waypoint.
+``blend`` = 0 stops exactly at the waypoint (a rest-to-rest move, as
+``move_to``).
 """
 
 from __future__ import annotations
@@ -152,6 +155,12 @@ def _reverses(a: Segment, b: Segment) -> bool:
     return any(a.axes[ax].d * b.axes[ax].d < 0.0 for ax in AXES)
 
 
+def _disjoint(a: Segment, b: Segment) -> bool:
+    """No axis moves in both segments: overlapping them any length keeps every
+    axis within its limits (each axis follows one segment at a time)."""
+    return not any(a.axes[ax].d != 0.0 and b.axes[ax].d != 0.0 for ax in AXES)
+
+
 @dataclass(frozen=True)
 class PathPlan:
     """A planned path: its segments, the arrival times (s after the start) at
@@ -198,7 +207,11 @@ def plan_path(start: Pose, waypoints: Sequence[Waypoint | Pose], limits: MotionL
         seg = _segment(t0, here, wp.pose, limits, speed)
         if segs and wps[k - 1].blend > 0.0:
             prev = segs[-1]
-            tau = min(prev.ramp, seg.ramp, _time_left_within(prev, wps[k - 1].blend))
+            within = _time_left_within(prev, wps[k - 1].blend)
+            if _disjoint(prev, seg):        # no axis in both: overlap as far as the zone
+                tau = min(within, prev.duration, seg.duration)
+            else:
+                tau = min(prev.ramp, seg.ramp, within)
             if prev.duration == 0.0 or seg.duration == 0.0 or _reverses(prev, seg):
                 tau = 0.0
             seg = _segment(prev.t0 + prev.duration - tau, here, wp.pose, limits, speed)

@@ -601,3 +601,71 @@ def test_a_safe_stop_in_a_blended_descent_with_the_fingers_opening_stops_both(tm
         assert await run == 0
 
     asyncio.run(main())
+
+
+def test_a_safe_stop_while_the_descent_overlaps_the_travel_leaves_nothing_moving(tmp_path):
+    """Over the pile the descent begins while the gantry still travels (x-y and z
+    in motion together, on the pybullet sim with a real heightmap): a safe stop
+    there freezes the gantry, sends nothing after it and holds FAULT."""
+    from pathlib import Path
+
+    from zenpickd import config as cfgmod
+    from zenpickd.calibration import ProjectiveCalibration
+    from zenpickd.supervisor import Supervisor
+    from zenpickd.wiring import build_devices
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = cfgmod.load(root / "config" / "sim.toml", {
+        "cell": {"state_dir": str(tmp_path / "s"), "runtime_dir": str(tmp_path / "r"),
+                 "autostart": False},
+        "learning": {"schedule": "never"}, "sim": {"objects": 25, "seed": 3},
+        "picking": {"low_score": 0.0}})
+    safe_z = cfg.gantry.safe_z
+
+    async def main():
+        devices = await asyncio.to_thread(build_devices, cfg)
+        world = devices.world
+        cfg.cell.state_dir.mkdir(parents=True)
+        ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
+                              max_residual=0.0).save(cfg.calibration_path)
+        log = _record_world(world)
+        sup = Supervisor(cfg, devices=devices)
+        run = asyncio.create_task(sup.run())
+        await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 120)
+        seen: list[int] = []
+        sup.state.listeners.append(
+            lambda t: seen.append(len(log)) if t.request == "fault" else None)
+        stops: list[asyncio.Task] = []
+        caught: list[dict] = []
+
+        async def watch():
+            while not stops:
+                with world.lock:
+                    p, v = dict(world.gantry.position), world.gantry.velocity()
+                if (sup.picker.phase is Phase.APPROACH and p["z"] < safe_z - 0.03
+                        and (v["x"] ** 2 + v["y"] ** 2) ** 0.5 > 0.1 and v["z"] < 0):
+                    caught.append({"pose": p, "v": v})
+                    stops.append(asyncio.create_task(sup.safe_stop("injected in the overlap")))
+                    return
+                await asyncio.sleep(0.0005)
+
+        await sup.rpc_start()
+        watcher = asyncio.create_task(watch())
+        await _until(lambda: seen, "a fault while the descent overlaps the travel", 150)
+        await _until(lambda: sup._job_task is None, "the job to end")
+        await stops[0]
+        await watcher
+        n = seen[0]
+        with world.lock:
+            pose = dict(world.gantry.position)
+        await sup.devices.clock.sleep(2.0)
+        assert caught and caught[0]["pose"]["z"] < safe_z - 0.03
+        assert log[n:] == [], f"after the stop in the overlap: {log[n:]}"
+        assert not world.gantry.moving
+        assert world.gantry.position == pytest.approx(pose, abs=1e-9)
+        assert sup.state.label == "fault"
+        sup.request_stop()
+        assert await run == 0
+        world.close()
+
+    asyncio.run(main())

@@ -193,6 +193,13 @@ class PickingConfig(_Strict):
     the heightmap (the belt's travel meanwhile, noise)."""
     chute_margin: float = Field(default=0.15, ge=0.0)
     """How far inside the edges of gantry.chute_mouth the release is (m)."""
+    memory_size: int = Field(default=0, ge=0, le=100)
+    """Failed grasps remembered (0: none): candidates within memory_radius of
+    one, where the belt has carried it, score memory_penalty less."""
+    memory_radius: float = Field(default=0.03, gt=0.0)
+    memory_penalty: float = Field(default=0.5, ge=0.0, le=1.0)
+    memory_s: float = Field(default=30.0, gt=0.0)
+    """A failed grasp is forgotten after this long (s of the cell's clock)."""
     release_gap: float = Field(default=0.05, ge=0.02)
     """Without the next handle's opening, the release opens this much wider than
     the fingers closed (m): enough to let go, little to close again."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import enum
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -113,6 +114,9 @@ class PickSettings:
     release_gap: float = 0.05
     """Without the next handle's opening, the release opens this much wider (m)
     than the fingers closed on the object."""
+    memory_size: int = 0
+    """Failed grasps remembered (``zenpickd.perception.memory``; 0: none)."""
+    memory_s: float = 30.0
 
 
 @dataclass
@@ -236,6 +240,9 @@ class Picker:
         self._prefetch: asyncio.Task | None = None  # the next decision, made in the carry
         self._release_width: float | None = None
         self._last_grasp: tuple[float, float, float] | None = None   # (x, y, encoder)
+        from zenpickd.perception.memory import FailureMemory
+
+        self.memory = FailureMemory(settings.memory_size, settings.memory_s)
 
     # -- phases -----------------------------------------------------------
     async def _timed(self, phase: Phase, coro, phases: dict[str, float]):
@@ -327,7 +334,7 @@ class Picker:
         w1 = time.perf_counter()
         plan = await self._timed(
             Phase.PLAN,
-            loop.run_in_executor(self.executor, self.planner.plan, depth, model, self.rng),
+            loop.run_in_executor(self.executor, self._planning(enc0), depth, model, self.rng),
             phases)
         phases["plan_wall"] = time.perf_counter() - w1
         unknown = getattr(plan, "unknown", None)
@@ -502,10 +509,13 @@ class Picker:
         self._last_grasp = (grasped.x, grasped.y, await self.plc.belt_position())
         if closed < s.slip_opening:
             res.reason = "closed_on_nothing"
+            self.memory.add(*self._last_grasp, self.clock.now())
             await self._timed(Phase.LIFT, self._lift(), phases)
         else:
             verdict = await self._carry(res, phases, closed)
             res.verdict, res.reason = verdict
+            if res.verdict == "failure":
+                self.memory.add(*self._last_grasp, self.clock.now())
         phases["cycle"] = self.clock.now() - cycle_t0
         return res
 
@@ -552,6 +562,14 @@ class Picker:
         # (conservative: the zone ends the approach later)
         descent = plan_path(here, wps, self.limits).segments[n_approach]
         return wps[:n_approach], wps[n_approach:], descent.t0
+
+    def _planning(self, enc0: float):
+        """The planner's ``plan``, given the remembered failed spots where the
+        frame captured at encoder ``enc0`` sees them (when there are any)."""
+        spots = self.memory.spots(enc0, self.clock.now())
+        if not len(spots):
+            return self.planner.plan
+        return functools.partial(self.planner.plan, avoid=spots)
 
     def _pile_zone(self, plan, h, here: Pose, yaw: float, travel: float, z_grip: float,
                    span: float) -> float:

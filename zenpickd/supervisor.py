@@ -343,6 +343,7 @@ class Supervisor:
             replan_radius=p.replan_radius, finger_speed=p.finger_speed,
             follow_pile=p.follow_pile, pile_clearance=p.pile_clearance,
             pile_margin=p.pile_margin, chute_margin=p.chute_margin, release_gap=p.release_gap,
+            memory_size=p.memory_size, memory_s=p.memory_s,
             chute_mouth=None if cfg.gantry.chute_mouth is None else tuple(cfg.gantry.chute_mouth))
         from zenpickd.perception.frames import FrameLimits
 
@@ -864,4 +865,5 @@ def planner_from_config(cfg, calibration, geometry):
     return Planner(calibration, grid, GripperModel(geometry, cell=grid.cell),
                    FeatureConfig(use_unknown=p.use_unknown), n_sample=p.n_sample,
                    n_angles=p.n_angles, low=p.low_score, p_low=p.p_low,
-                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top)
+                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top,
+                   memory_radius=p.memory_radius, memory_penalty=p.memory_penalty)

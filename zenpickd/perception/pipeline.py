@@ -144,6 +144,7 @@ class Planner:
     def __init__(self, calib, grid: Grid, gripper, feature_cfg: FeatureConfig | None = None,
                  n_sample: int = 200, n_angles: int = 16, *, low: float = 0.1,
                  p_low: float = 0.05, low_rel: float = 0.0, denoise: bool = True,
+                 memory_radius: float = 0.03, memory_penalty: float = 0.5,
                  min_rise: float | None = None, min_weight: float = 0.0,
                  threads: int | None = None, cascade: bool = False, cascade_top: int = 200,
                  cascade_explore: int = 50) -> None:
@@ -160,6 +161,7 @@ class Planner:
         self.calib, self.grid, self.gripper = calib, grid, gripper
         self.n_sample, self.n_angles = int(n_sample), int(n_angles)
         self.low, self.p_low, self.low_rel = float(low), float(p_low), float(low_rel)
+        self.memory_radius, self.memory_penalty = float(memory_radius), float(memory_penalty)
         self.denoise = bool(denoise)
         self.min_rise = MIN_RISE if min_rise is None else float(min_rise)
         self.min_weight = float(min_weight)
@@ -201,20 +203,25 @@ class Planner:
         return max(self.low, self.low_rel * float(getattr(model, "base_rate", 0.0) or 0.0))
 
     def plan(self, depth, model=None, rng: np.random.Generator | None = None, *,
-             all_handles: bool | None = None) -> Plan:
+             all_handles: bool | None = None, avoid: np.ndarray | None = None) -> Plan:
         """Decide on one depth frame (H, W) (metres, or uint16 mm; 0 = invalid).
 
         model: None (stage 1 only: a random sampled handle) or a classifier
         (see ``score_candidates``); rng: a seeded Generator (sampling, choice);
         all_handles: score every closed handle through the cascade (None:
-        the planner's ``cascade``; it needs a model, stage 1 samples).
+        the planner's ``cascade``; it needs a model, stage 1 samples); avoid:
+        (K, 2) spots (m, the frame's x-y) where picks just failed
+        (``zenpickd.perception.memory``): candidates within ``memory_radius``
+        of one score ``memory_penalty`` less (a share), and stage 1 draws
+        among the others.
         """
         with self._threads():
             warm_kernels()
             t0 = time.perf_counter()
             hm, unknown = self.heightmap(depth)
             t_hm = time.perf_counter() - t0
-            plan = self.plan_heightmap(hm, unknown, model, rng, all_handles=all_handles)
+            plan = self.plan_heightmap(hm, unknown, model, rng, all_handles=all_handles,
+                                       avoid=avoid)
         plan.timings = {"heightmap": t_hm, **plan.timings, "total": time.perf_counter() - t0}
         return plan
 
@@ -231,12 +238,39 @@ class Planner:
             numba.set_num_threads(prev)
 
     def plan_heightmap(self, hm, unknown, model=None, rng: np.random.Generator | None = None,
-                       *, all_handles: bool | None = None) -> Plan:
+                       *, all_handles: bool | None = None,
+                       avoid: np.ndarray | None = None) -> Plan:
         """Like ``plan`` from a heightmap (ny, nx) m and its unknown mask (or None)."""
         with self._threads():
-            return self._plan_heightmap(hm, unknown, model, rng, all_handles)
+            return self._plan_heightmap(hm, unknown, model, rng, all_handles, avoid)
 
-    def _plan_heightmap(self, hm, unknown, model, rng, all_handles: bool) -> Plan:
+    def _choose(self, scores, cands, rng, model, avoid) -> Choice:
+        """``policy.choose`` with the failure memory: candidates near a spot in
+        ``avoid`` score ``memory_penalty`` less (the choice keeps the model's own
+        score), and stage 1 draws among the others while there are any."""
+        from zenpickd.perception.memory import near_spots
+
+        low = self.low_for(model)
+        near = None
+        if avoid is not None and len(avoid) and len(cands) and self.memory_penalty > 0:
+            near = near_spots(np.column_stack([cands.x, cands.y]), avoid, self.memory_radius)
+            if not near.any():
+                near = None
+        if near is None:
+            return choose(scores, rng, n=len(cands), low=low, p_low=self.p_low)
+        if scores is None:
+            rest = np.flatnonzero(~near)
+            if rest.size == 0:
+                return choose(None, rng, n=len(cands))
+            c = choose(None, rng, n=rest.size)
+            return Choice(int(rest[c.index]), None, c.reason)
+        lowered = np.where(near, scores * (1.0 - self.memory_penalty), scores)
+        c = choose(lowered, rng, n=len(cands), low=low, p_low=self.p_low)
+        if c.index is None:
+            return c
+        return Choice(c.index, float(scores[c.index]), c.reason)
+
+    def _plan_heightmap(self, hm, unknown, model, rng, all_handles: bool, avoid) -> Plan:
         from zenpickd.perception.denoise import median3
         from zenpickd.perception.handles import (
             expand_extra_openings,
@@ -263,7 +297,8 @@ class Planner:
 
         hs = median3(hm) if self.denoise else hm
         if (self.cascade if all_handles is None else all_handles) and model is not None:
-            return self._plan_cascade(hm, hs, unknown, model, rng, timings, lap, t_start)
+            return self._plan_cascade(hm, hs, unknown, model, rng, timings, lap, t_start,
+                                      avoid)
         found = find_handles(hs, self.grid, self.gripper, n_angles=self.n_angles,
                              unknown=unknown, min_rise=self.min_rise,
                              min_weight=self.min_weight)
@@ -275,13 +310,14 @@ class Planner:
         lap("features")
         scores = None if model is None else score_candidates(model, feats)
         lap("score")
-        choice = choose(scores, rng, n=len(cands), low=self.low_for(model), p_low=self.p_low)
+        choice = self._choose(scores, cands, rng, model, avoid)
         chosen = None if choice.index is None else cands.row(choice.index)
         lap("choose")
         timings["total"] = time.perf_counter() - t_start
         return Plan(hm, unknown, found, cands, slices, feats, scores, choice, chosen, timings)
 
-    def _plan_cascade(self, hm, hs, unknown, model, rng, timings, lap, t_start) -> Plan:
+    def _plan_cascade(self, hm, hs, unknown, model, rng, timings, lap, t_start,
+                      avoid) -> Plan:
         """Every closed handle through the cascade (``zenpickd.perception.cascade``)."""
         from zenpickd.perception.cascade import cheap_features
         from zenpickd.perception.handles import (
@@ -320,7 +356,7 @@ class Planner:
             d.add(model, cheap[pick], feats, handle, scores)
             d.fit(model, lambda f: score_candidates(model, f))
         lap("distill")
-        choice = choose(scores, rng, n=len(cands), low=self.low_for(model), p_low=self.p_low)
+        choice = self._choose(scores, cands, rng, model, avoid)
         chosen = None if choice.index is None else cands.row(choice.index)
         lap("choose")
         timings["total"] = time.perf_counter() - t_start

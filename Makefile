@@ -20,9 +20,11 @@ run: $(STAMP)
 	rm -f var/sim/attempts.sqlite* && rm -rf var/sim/models
 	$(PY) -m zenpickd --config config/sim.toml --picks $(PICKS) --progress --report
 
+# Two workers: most of the suite's wall time is emulators and daemons waiting in
+# real time, which overlaps on two cores (17 min serial, ~10 min with two).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q -n 2
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -243,7 +243,9 @@ async def test_queued_is_not_slower_than_sequential_moves(cell, deviation):
         m = await g.queue(ZIGZAG, timeout=5)
         await m.wait()
         queued = time.monotonic() - t0
-        assert queued == pytest.approx(m.arrivals[-1], abs=0.25)     # the prediction
+        # the prediction: never later than the emulated controller can be; on a
+        # loaded machine the emulator's real-time loop may run behind it
+        assert m.arrivals[-1] - 0.25 <= queued <= m.arrivals[-1] + 1.0
         await g.move_to(START, timeout=10)
         t0 = time.monotonic()
         for w in ZIGZAG:

@@ -86,6 +86,23 @@ def test_a_drop_sharing_no_axis_with_the_travel_overlaps_it_for_the_whole_zone()
     assert t1.t0 + t1.duration - t2.t0 <= min(t1.ramp, t2.ramp) + 1e-9
 
 
+@pytest.mark.parametrize("dx,zone", [(0.05, 0.05), (0.1, 0.1), (0.2, 0.2), (0.03, 0.05)])
+def test_a_short_travel_between_a_climb_and_a_drop_never_lets_three_overlap(dx, zone):
+    """After a lift that closed on nothing: climb 5 cm, a short travel, the drop. The
+    drop shares z with the climb: it must not begin before the climb has ended."""
+    here = Pose(0.5, 0.5, 0.40, 0.0)
+    wps = [Waypoint(Pose(0.5, 0.5, 0.45, 0.0), 0.05), Waypoint(Pose(0.5 + dx, 0.5, 0.45), zone),
+           Pose(0.5 + dx, 0.5, 0.10)]
+    plan = plan_path(here, wps, LIM)
+    climb, _, drop = plan.segments
+    assert drop.t0 >= climb.t0 + climb.duration - 1e-12
+    ts, pos, vel = _sample(plan, 6000)
+    acc = np.diff(vel, axis=0) / np.diff(ts)[:, None]
+    amax = np.array([LIM.a_xy, LIM.a_xy, LIM.a_z, LIM.a_yaw])
+    assert np.all(np.abs(acc) <= amax * 1.02 + 1e-6)
+    assert pos[:, 2].max() <= 0.45 + 1e-9
+
+
 def test_a_corner_where_an_axis_turns_back_is_not_blended():
     a, b, c = Pose(0.0, 0.0, 0.3), Pose(1.0, 0.0, 0.3), Pose(0.2, 0.5, 0.3)
     blended = plan_path(a, [Waypoint(b, 0.2), c], LIM)

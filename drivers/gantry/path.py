@@ -19,7 +19,8 @@ its acceleration stays within the limit (a corner where an axis turns back
 is not blended: there the two decelerations would add up); the overlap is
 then at most the shorter ramp. Two segments that share no axis (a travel in
 x-y and a drop in z) overlap for as long as the zone lasts: each axis still
-follows one segment at a time. The path passes within r of the waypoint.
+follows one segment at a time. A segment never begins before the one two
+back has ended (at most two overlap). The path passes within r of the waypoint.
 ``blend`` = 0 stops exactly at the waypoint (a rest-to-rest move, as
 ``move_to``).
 """
@@ -214,7 +215,10 @@ def plan_path(start: Pose, waypoints: Sequence[Waypoint | Pose], limits: MotionL
                 tau = min(prev.ramp, seg.ramp, within)
             if prev.duration == 0.0 or seg.duration == 0.0 or _reverses(prev, seg):
                 tau = 0.0
-            seg = _segment(prev.t0 + prev.duration - tau, here, wp.pose, limits, speed)
+            # never three at once: the pairs' checks above cover two segments only
+            t_free = max((q.t0 + q.duration for q in segs[:-1]), default=0.0)
+            t_start = max(prev.t0 + prev.duration - tau, t_free)
+            seg = _segment(t_start, here, wp.pose, limits, speed)
         segs.append(seg)
         arrivals.append(seg.t0 + seg.duration)
         here, t0 = wp.pose, seg.t0 + seg.duration

@@ -11,6 +11,7 @@ import asyncio
 import csv
 import json
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,12 +100,22 @@ def overrides(state: Path, seed: int, extra: dict) -> dict:
 def run(state: Path, ov: dict, observers, *, on_ready=None, calibration: Path | None = None,
         warm_db: Path | None = None, log_file: Path | None = None, config: Path = SIM):
     """Run the daemon (``config``, default the sim's) until it exits by itself;
-    returns the Supervisor."""
+    returns the Supervisor.
+
+    With a ``calibration`` file the run starts from a copy of it and never
+    calibrates itself: autostart is off and picking is started once the daemon
+    is up (a calibration the daemon cannot use ends the run, saying why on
+    stderr, with no attempt). Without one (or a path that does not exist) the
+    daemon autocalibrates as configured."""
+    from zenpickd.control import RpcError
+    from zenpickd.states import Machine
     from zenpickd.supervisor import Supervisor
 
     state.mkdir(parents=True, exist_ok=True)
-    if calibration is not None and calibration.exists():
+    given = calibration is not None and calibration.exists()
+    if given:
         shutil.copy(calibration, state / "calibration.json")
+        ov = cfgmod.merge(ov, {"cell": {"autostart": False}})
     if warm_db is not None:
         shutil.copy(warm_db, state / "attempts.sqlite")
     cfg = cfgmod.load(config, ov)
@@ -114,21 +125,111 @@ def run(state: Path, ov: dict, observers, *, on_ready=None, calibration: Path | 
     sup.trainer_stderr = fh
     sup.observers.extend(observers)
 
+    async def start() -> None:             # what autostart does, minus the autocalibration
+        while sup.state.machine is Machine.STARTING:
+            await asyncio.sleep(0.05)
+        if sup.state.machine is not Machine.READY:
+            return                           # a fault in bring-up: exit_on_fault ends it
+        try:
+            await sup.rpc_start()
+        except RpcError as err:
+            print(f"experiment: the daemon did not start picking in {state}: {err.message}",
+                  file=sys.stderr)
+            sup.request_stop("start refused")
+
     async def main():
         task = asyncio.create_task(sup.run())
         while sup.devices is None or sup.devices.world is None:
             if task.done():
                 break
             await asyncio.sleep(0.05)
+        starter = asyncio.create_task(start()) if given and sup.devices is not None else None
         if sup.devices is not None and on_ready is not None:
             on_ready(sup)
-        return await task
+        try:
+            return await task
+        finally:
+            if starter is not None:
+                starter.cancel()
 
     try:
         asyncio.run(main())
     finally:
         fh.close()
     return sup
+
+
+class NoCalibration(RuntimeError):
+    """The daemon made no calibration on the empty belt."""
+
+
+def calibrate_empty(state: Path, seed: int, extra: dict, *, config: Path = SIM) -> dict:
+    """Let the daemon calibrate itself on an empty belt: a run in ``state`` (wiped
+    first) whose world has no objects (``sim.objects = 0``, laid over ``extra``),
+    without autostart: once up it homes if need be, calibrates as ``zenpickctl
+    calibrate`` does, and stops. Returns ``{"objects": n}``, the objects the
+    calibration run's world held (0 unless ``extra`` changed the world's make-up);
+    raises NoCalibration naming ``state`` and the daemon's answer if no
+    ``calibration.json`` came of it."""
+    from zenpickd.control import RpcError
+    from zenpickd.states import Machine
+
+    if state.exists():
+        shutil.rmtree(state)
+    ov = overrides(state, seed, cfgmod.merge(extra, {"sim": {"objects": 0},
+                                                     "cell": {"autostart": False}}))
+    seen: dict = {}
+    tasks: list = []
+
+    async def calibrate(sup) -> None:
+        try:
+            while sup.state.machine is Machine.STARTING:
+                await asyncio.sleep(0.05)
+            if sup.state.machine is Machine.READY:
+                if not sup.devices.gantry.homed:
+                    await sup.rpc_home()
+                await sup.rpc_calibrate()
+        except RpcError as err:
+            seen["error"] = err.message
+        finally:
+            sup.request_stop("calibration run done")
+
+    def ready(sup) -> None:
+        seen["objects"] = len(sup.devices.world.object_ids())
+        tasks.append(asyncio.get_running_loop().create_task(calibrate(sup)))
+
+    sup = run(state, ov, [], on_ready=ready, config=config)
+    if not (state / "calibration.json").is_file():
+        why = seen.get("error") or sup.fault or "no calibration.json"
+        raise NoCalibration(f"the daemon did not calibrate on the empty belt: {why} "
+                            f"(see {state})")
+    return {"objects": seen.get("objects")}
+
+
+def calibration_for(out: Path, given: Path | None, seed: int, extra: dict, *,
+                    config: Path = SIM) -> tuple[Path, dict]:
+    """The calibration every run under ``out`` starts from, written fresh to
+    ``out/calibration.json``: a copy of ``given`` (a file the caller named), else
+    the one ``calibrate_empty`` makes in ``out/calibrate``. Nothing else is read:
+    a calibration left in ``out`` by an earlier invocation is replaced. Returns
+    (the path, {"source": ..., "objects": objects in the calibration world or
+    None when given})."""
+    out.mkdir(parents=True, exist_ok=True)
+    calib = out / "calibration.json"
+    calib.unlink(missing_ok=True)
+    if given is not None:
+        shutil.copy(given, calib)
+        return calib, {"source": str(given), "objects": None}
+    state = out / "calibrate"
+    seen = calibrate_empty(state, seed, extra, config=config)
+    shutil.copy(state / "calibration.json", calib)
+    return calib, {"source": "empty belt", **seen}
+
+
+def check_calibration_arg(ap, path: Path | None) -> None:
+    """argparse error unless ``--calibration`` is absent or names a file."""
+    if path is not None and not path.is_file():
+        ap.error(f"--calibration {path}: no such file")
 
 
 def write_csv(rows: list[Row], path: Path) -> None:

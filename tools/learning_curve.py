@@ -10,7 +10,17 @@ verdict by ground truth, model version) and one PNG of success per block of
 25 attempts, one line per schedule, model updates marked. Prints a table;
 the last line is one JSON object.
 
-    python tools/learning_curve.py [--attempts 600] [--seed 0] [--out DIR] [--quick]
+Calibration: ``--calibration FILE`` starts every schedule from that file (an
+argparse error if it does not exist). Without it the daemon first calibrates
+itself on an empty belt, in ``OUT/calibrate`` (the same config, no objects in
+the world), and every schedule starts from that file (``OUT/calibration.json``).
+Nothing else is read. Each schedule ends at ``--attempts`` or at ``--limit``
+simulated seconds (default 20 s per attempt; an attempt takes ~2.6 s). A
+schedule whose run made no attempt is refused: exit status 1, the reason on
+stderr, no table line and no JSON.
+
+    python tools/learning_curve.py [--attempts 600] [--seed 0] [--objects-config FILE]
+        [--calibration FILE] [--limit S] [--out DIR] [--quick]
 """
 
 from __future__ import annotations
@@ -27,6 +37,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tools import experiment as ex
 from zenpickd.report import block_rates, plot_learning_curve
+
+
+class TimeLimit:
+    """Observer that stops the daemon once the sim clock passes ``limit_s``."""
+
+    def __init__(self, limit_s: float) -> None:
+        self.limit_s = limit_s
+        self.reached = False
+
+    def __call__(self, sup, res) -> None:
+        if not self.reached and sup.devices.clock.now() > self.limit_s:
+            self.reached = True
+            sup.request_stop("time limit")
 
 
 def summarise(name: str, rows: list[ex.Row], block: int) -> dict:
@@ -54,12 +77,18 @@ def main(argv=None) -> int:
     ap.add_argument("--objects-config", type=Path, default=None, help="object-mix TOML")
     ap.add_argument("--objects", type=int, default=None, help="override the mix's count")
     ap.add_argument("--block", type=int, default=25)
+    ap.add_argument("--limit", type=float, default=None,
+                    help="simulated seconds per schedule (default 20 s per attempt)")
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="start every schedule from this calibration file (default: "
+                         "calibrate on an empty belt first)")
     ap.add_argument("--out", type=Path, default=Path("out/learning_curve"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override for the daemon, as zenpickd --set (repeatable)")
     ap.add_argument("--quick", action="store_true",
                     help="tiny run for tests: 30 attempts, few objects, early training")
     args = ap.parse_args(argv)
+    ex.check_calibration_arg(ap, args.calibration)
     names = [s.strip() for s in args.schedules.split(",") if s.strip()]
     for n in names:
         if n not in ex.SCHEDULES:
@@ -76,8 +105,11 @@ def main(argv=None) -> int:
     for item in args.set:
         extra = ex.cfgmod.merge(extra, ex.cfgmod.parse_override(item))
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    calib = out / "calibration.json"
+    try:
+        calib, cal_info = ex.calibration_for(out, args.calibration, args.seed, extra)
+    except ex.NoCalibration as err:
+        print(f"learning_curve: {err}", file=sys.stderr)
+        return 1
     results, series = {}, {}
     for name in names:
         state = out / name
@@ -90,16 +122,21 @@ def main(argv=None) -> int:
             ex.cfgmod.merge({"cell": {"max_picks": attempts, "mode": "continuous"}}, extra),
             sched))
         scorer = ex.Scorer()
+        limit = TimeLimit(args.limit if args.limit is not None else 20.0 * attempts)
         t0 = time.perf_counter()
-        sup = ex.run(state, ov, [scorer], on_ready=lambda s, sc=scorer: sc.start(s.devices.world),
-                     calibration=calib)
+        sup = ex.run(state, ov, [scorer, limit], calibration=calib,
+                     on_ready=lambda s, sc=scorer: sc.start(s.devices.world))
         wall = time.perf_counter() - t0
-        if not calib.exists() and (state / "calibration.json").exists():
-            shutil.copy(state / "calibration.json", calib)
+        if not scorer.rows:
+            print(f"learning_curve: refused: schedule {name} made no attempt (fault "
+                  f"{sup.fault}; see {state})", file=sys.stderr)
+            return 1
         ex.write_csv(scorer.rows, out / f"{name}.csv")
         res = summarise(name, scorer.rows, block)
         res["wall_s"] = round(wall, 1)
         res["fault"] = sup.fault
+        res["ended"] = ("time limit" if limit.reached
+                        else "max_picks" if len(scorer.rows) >= attempts else "stopped")
         results[name] = res
         versions = np.array([-1 if r.model_version is None else r.model_version
                              for r in scorer.rows])
@@ -116,6 +153,7 @@ def main(argv=None) -> int:
     last = dict(results[main_name])
     last["runs"] = results
     last["png"] = str(png)
+    last["calibration"] = cal_info
     print(ex.dump(last))
     return 0
 

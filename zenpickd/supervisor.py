@@ -340,7 +340,11 @@ class Supervisor:
             slip_opening=p.slip_opening, phase_timeout=p.phase_timeout,
             release_dwell=p.release_dwell, blend=p.blend, prefetch=p.prefetch,
             view=Grid(**cfg.grid.model_dump()).extent, max_frame_age=p.max_frame_age,
-            replan_radius=p.replan_radius, finger_speed=p.finger_speed)
+            replan_radius=p.replan_radius, finger_speed=p.finger_speed,
+            follow_pile=p.follow_pile, pile_clearance=p.pile_clearance,
+            pile_margin=p.pile_margin, chute_margin=p.chute_margin, release_gap=p.release_gap,
+            memory_size=p.memory_size, memory_s=p.memory_s,
+            chute_mouth=None if cfg.gantry.chute_mouth is None else tuple(cfg.gantry.chute_mouth))
         from zenpickd.perception.frames import FrameLimits
 
         f = cfg.frames
@@ -861,4 +865,5 @@ def planner_from_config(cfg, calibration, geometry):
     return Planner(calibration, grid, GripperModel(geometry, cell=grid.cell),
                    FeatureConfig(use_unknown=p.use_unknown), n_sample=p.n_sample,
                    n_angles=p.n_angles, low=p.low_score, p_low=p.p_low,
-                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top)
+                   low_rel=p.low_score_rel, cascade=p.cascade, cascade_top=p.cascade_top,
+                   memory_radius=p.memory_radius, memory_penalty=p.memory_penalty)

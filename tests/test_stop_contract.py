@@ -214,35 +214,49 @@ def _record_world(world) -> list:
     return log
 
 
-@pytest.mark.parametrize("phase", PICK_PHASES, ids=[p.value for p in PICK_PHASES])
-def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
+def _pybullet_config(tmp_path):
+    """The sim cell's config (25 objects, seed 3, no training, every handle worth a try)."""
     from pathlib import Path
 
     from zenpickd import config as cfgmod
-    from zenpickd.calibration import ProjectiveCalibration
-    from zenpickd.supervisor import Supervisor
-    from zenpickd.wiring import build_devices
 
     root = Path(__file__).resolve().parents[1]
-    cfg = cfgmod.load(root / "config" / "sim.toml", {
+    return cfgmod.load(root / "config" / "sim.toml", {
         "cell": {"state_dir": str(tmp_path / "s"), "runtime_dir": str(tmp_path / "r"),
                  "autostart": False},
         "learning": {"schedule": "never"}, "sim": {"objects": 25, "seed": 3},
         "picking": {"low_score": 0.0}})
 
+
+async def _pybullet_cell(cfg):
+    """(Supervisor, world, the world's motion log, the daemon's task, seen): the daemon
+    on the pybullet sim with its true calibration, idle; ``seen`` gets the log's
+    length at each entry into FAULT."""
+    from zenpickd.calibration import ProjectiveCalibration
+    from zenpickd.supervisor import Supervisor
+    from zenpickd.wiring import build_devices
+
+    devices = await asyncio.to_thread(build_devices, cfg)
+    world = devices.world
+    cfg.cell.state_dir.mkdir(parents=True)
+    ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
+                          max_residual=0.0).save(cfg.calibration_path)
+    log = _record_world(world)
+    sup = Supervisor(cfg, devices=devices)
+    run = asyncio.create_task(sup.run())
+    await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 120)
+    seen: list[int] = []
+    sup.state.listeners.append(
+        lambda t: seen.append(len(log)) if t.request == "fault" else None)
+    return sup, world, log, run, seen
+
+
+@pytest.mark.parametrize("phase", PICK_PHASES, ids=[p.value for p in PICK_PHASES])
+def test_safe_stop_in_every_phase_on_the_pybullet_sim(tmp_path, phase):
+    cfg = _pybullet_config(tmp_path)
+
     async def main():
-        devices = await asyncio.to_thread(build_devices, cfg)
-        world = devices.world
-        cfg.cell.state_dir.mkdir(parents=True)
-        ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
-                              max_residual=0.0).save(cfg.calibration_path)
-        log = _record_world(world)
-        sup = Supervisor(cfg, devices=devices)
-        run = asyncio.create_task(sup.run())
-        await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 120)
-        seen: list[int] = []
-        sup.state.listeners.append(
-            lambda t: seen.append(len(log)) if t.request == "fault" else None)
+        sup, world, log, run, seen = await _pybullet_cell(cfg)
         loop = asyncio.get_running_loop()
         stops: list[asyncio.Task] = []
         sup.picker.on_phase.append(lambda p: p is phase and not stops and stops.append(
@@ -607,34 +621,11 @@ def test_a_safe_stop_while_the_descent_overlaps_the_travel_leaves_nothing_moving
     """Over the pile the descent begins while the gantry still travels (x-y and z
     in motion together, on the pybullet sim with a real heightmap): a safe stop
     there freezes the gantry, sends nothing after it and holds FAULT."""
-    from pathlib import Path
-
-    from zenpickd import config as cfgmod
-    from zenpickd.calibration import ProjectiveCalibration
-    from zenpickd.supervisor import Supervisor
-    from zenpickd.wiring import build_devices
-
-    root = Path(__file__).resolve().parents[1]
-    cfg = cfgmod.load(root / "config" / "sim.toml", {
-        "cell": {"state_dir": str(tmp_path / "s"), "runtime_dir": str(tmp_path / "r"),
-                 "autostart": False},
-        "learning": {"schedule": "never"}, "sim": {"objects": 25, "seed": 3},
-        "picking": {"low_score": 0.0}})
+    cfg = _pybullet_config(tmp_path)
     safe_z = cfg.gantry.safe_z
 
     async def main():
-        devices = await asyncio.to_thread(build_devices, cfg)
-        world = devices.world
-        cfg.cell.state_dir.mkdir(parents=True)
-        ProjectiveCalibration(matrix=world.true_projective_matrix(), rms=0.0,
-                              max_residual=0.0).save(cfg.calibration_path)
-        log = _record_world(world)
-        sup = Supervisor(cfg, devices=devices)
-        run = asyncio.create_task(sup.run())
-        await _until(lambda: sup.state.label in ("idle", "fault"), "idle", 120)
-        seen: list[int] = []
-        sup.state.listeners.append(
-            lambda t: seen.append(len(log)) if t.request == "fault" else None)
+        sup, world, log, run, seen = await _pybullet_cell(cfg)
         stops: list[asyncio.Task] = []
         caught: list[dict] = []
 

@@ -434,19 +434,19 @@ class Picker:
         # the widest the fingers are on the way: the footprint the approach must clear;
         # the descent begins over the pile as early as it clears it, else s.blend
         # before the travel's end, else after it (and always after it at blend 0)
-        span = max(open_w, sensed, self._release_width or 0.0 if releasing else 0.0)
+        span = max(open_w, sensed, (self._release_width or 0.0) if releasing else 0.0)
         travel = (await self.plc.belt_position()) - enc0
         zones = ([self._pile_zone(plan, h, here, yaw, travel, z_grip, span), s.blend]
                  if s.blend > 0 else [])
         fingers_open = False
         for zone in sorted({z for z in zones if z > 0.0}, reverse=True):
-            approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, enc0,
+            approach, descend, t_zone = await self._approach_path(h, here, yaw, z_grip, travel,
                                                                   zone)
             if at_width or to_go + 0.1 <= t_zone:
                 fingers_open = True
                 break
         if not fingers_open:
-            approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, enc0, 0.0)
+            approach, descend, _ = await self._approach_path(h, here, yaw, z_grip, travel, 0.0)
         # where the gantry would get each target: out of travel is no attempt
         reach = getattr(self.gantry, "reachable", None)
         if reach is not None and not all(reach(w.pose) for w in approach + descend):
@@ -524,18 +524,17 @@ class Picker:
         if charge is not None and dt > 0:
             await charge(dt)
 
-    async def _approach_path(self, h, here: Pose, yaw: float, z_grip: float, enc0: float,
+    async def _approach_path(self, h, here: Pose, yaw: float, z_grip: float, travel: float,
                              zone: float):
         """(approach waypoints, descent waypoints, when the descent begins s from
         now): the descent begins ``zone`` m (x-y) before the travel ends (0: after
-        it). Tracked: the targets over the handle shifted by the belt travel since
-        capture plus the belt speed times the grasp's arrival as the gantry
+        it). Tracked: the targets over the handle shifted by ``travel`` (the belt's
+        since capture, m) plus the belt speed times the grasp's arrival as the gantry
         predicts it (``Gantry.predict``: a controller with its own look-ahead
         predicts by that)."""
         from drivers.gantry.path import Waypoint, plan_path
 
         s = self.s
-        travel = (await self.plc.belt_position()) - enc0
         fixed: list[tuple[Pose, float, bool]] = []          # (pose, blend, tracked)
         if here.z < s.safe_z - 1e-3:
             fixed.append((self._clamp(Pose(here.x, here.y, s.safe_z, here.yaw)), s.blend, False))

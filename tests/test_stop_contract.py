@@ -655,6 +655,13 @@ def test_a_safe_stop_while_the_descent_overlaps_the_travel_leaves_nothing_moving
         assert not world.gantry.moving
         assert world.gantry.position == pytest.approx(pose, abs=1e-9)
         assert sup.state.label == "fault"
+        with pytest.raises(RpcError):                 # calibrate cannot clear it
+            await sup.rpc_calibrate()
+        assert sup.state.label == "fault" and log[n:] == []
+        await sup.rpc_estop_reset()                   # only a reset leaves FAULT ...
+        assert sup.state.label == "idle"
+        await sup.devices.clock.sleep(1.0)
+        assert log[n:] == []                          # ... and moves nothing by itself
         sup.request_stop()
         assert await run == 0
         world.close()
